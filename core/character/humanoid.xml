@@ -3,8 +3,11 @@
 <mujoco model="insactor_humanoid">
   <compiler angle="radian" inertiafromgeom="true"/>
   <option timestep="0.00208333333" gravity="0 0 -9.81"/>
+  <custom>
+    <numeric name="matrix_inv_iterations" data="0"/>
+  </custom>
   <default>
-    <geom contype="2" conaffinity="1" condim="3" friction="1 0.005 0.0001"/>
+    <geom contype="2" conaffinity="1" condim="3" friction="1 0.005 0.0001" solref="0.005 1"/>
   </default>
   <worldbody>
     <geom name="floor" type="plane" size="40 40 0.1" contype="1" conaffinity="2"/>
@@ -12,67 +15,67 @@
       <freejoint name="pelvis"/>
       <geom name="pelvis_sphere0" mass="6" type="sphere" pos="0 0 0.07" size="0.09"/>
       <body name="chest" pos="0 0 0.236151">
-        <joint name="chest_y" type="hinge" axis="0 1 0" damping="100"/>
-        <joint name="chest_z" type="hinge" axis="0 0 1" damping="100"/>
-        <joint name="chest_x" type="hinge" axis="1 0 0" damping="100"/>
+        <joint name="chest_y" type="hinge" axis="0 1 0" damping="100" armature="0.01"/>
+        <joint name="chest_z" type="hinge" axis="0 0 1" damping="100" armature="0.01"/>
+        <joint name="chest_x" type="hinge" axis="1 0 0" damping="100" armature="0.01"/>
         <geom name="chest_sphere0" mass="14" type="sphere" pos="0 0 0.12" size="0.11"/>
         <body name="head" pos="0 0 0.223894">
-          <joint name="head_z" type="hinge" axis="0 0 1" damping="10"/>
-          <joint name="head_x" type="hinge" axis="1 0 0" damping="10"/>
-          <joint name="head_y" type="hinge" axis="0 1 0" damping="10"/>
+          <joint name="head_z" type="hinge" axis="0 0 1" damping="10" armature="0.01"/>
+          <joint name="head_x" type="hinge" axis="1 0 0" damping="10" armature="0.01"/>
+          <joint name="head_y" type="hinge" axis="0 1 0" damping="10" armature="0.01"/>
           <geom name="head_sphere0" mass="2" type="sphere" pos="0 0 0.175" size="0.1025"/>
         </body>
         <body name="right_upper_arm" pos="-0.02405 -0.18311 0.2435">
-          <joint name="right_upper_arm_x" type="hinge" axis="1 0 0" damping="40"/>
-          <joint name="right_upper_arm_z" type="hinge" axis="0 0 1" damping="40"/>
-          <joint name="right_upper_arm_y" type="hinge" axis="0 1 0" damping="40"/>
+          <joint name="right_upper_arm_x" type="hinge" axis="1 0 0" damping="40" armature="0.01"/>
+          <joint name="right_upper_arm_z" type="hinge" axis="0 0 1" damping="40" armature="0.01"/>
+          <joint name="right_upper_arm_y" type="hinge" axis="0 1 0" damping="40" armature="0.01"/>
           <geom name="right_upper_arm_capsule0" mass="1.5" type="capsule" fromto="0 0 -0.05 0 0 -0.23" size="0.045"/>
           <body name="right_forearm" pos="0 0 -0.274788">
-            <joint name="right_forearm" type="hinge" axis="0 -1 0" damping="30" limited="true" range="-0.1 3.1"/>
+            <joint name="right_forearm" type="hinge" axis="0 -1 0" damping="30" armature="0.01" limited="true" range="-0.1 3.1"/>
             <geom name="right_forearm_capsule0" mass="1" type="capsule" fromto="0 0 -0.0525 0 0 -0.1875" size="0.04"/>
             <geom name="right_forearm_sphere1" mass="0.5" type="sphere" pos="0 0 -0.258947" size="0.04"/>
           </body>
         </body>
         <body name="left_upper_arm" pos="-0.02405 0.18311 0.2435">
-          <joint name="left_upper_arm_x" type="hinge" axis="1 0 0" damping="40"/>
-          <joint name="left_upper_arm_z" type="hinge" axis="0 0 1" damping="40"/>
-          <joint name="left_upper_arm_y" type="hinge" axis="0 1 0" damping="40"/>
+          <joint name="left_upper_arm_x" type="hinge" axis="1 0 0" damping="40" armature="0.01"/>
+          <joint name="left_upper_arm_z" type="hinge" axis="0 0 1" damping="40" armature="0.01"/>
+          <joint name="left_upper_arm_y" type="hinge" axis="0 1 0" damping="40" armature="0.01"/>
           <geom name="left_upper_arm_capsule0" mass="1.5" type="capsule" fromto="0 0 -0.05 0 0 -0.23" size="0.045"/>
           <body name="left_forearm" pos="0 0 -0.274788">
-            <joint name="left_forearm" type="hinge" axis="0 -1 0" damping="30" limited="true" range="-0.1 3.1"/>
+            <joint name="left_forearm" type="hinge" axis="0 -1 0" damping="30" armature="0.01" limited="true" range="-0.1 3.1"/>
             <geom name="left_forearm_capsule0" mass="1" type="capsule" fromto="0 0 -0.0525 0 0 -0.1875" size="0.04"/>
             <geom name="left_forearm_sphere1" mass="0.5" type="sphere" pos="0 0 -0.258947" size="0.04"/>
           </body>
         </body>
       </body>
       <body name="right_thigh" pos="0 -0.084887 0">
-        <joint name="right_thigh_y" type="hinge" axis="0 1 0" damping="50"/>
-        <joint name="right_thigh_z" type="hinge" axis="0 0 1" damping="50"/>
-        <joint name="right_thigh_x" type="hinge" axis="1 0 0" damping="50"/>
+        <joint name="right_thigh_y" type="hinge" axis="0 1 0" damping="50" armature="0.01"/>
+        <joint name="right_thigh_z" type="hinge" axis="0 0 1" damping="50" armature="0.01"/>
+        <joint name="right_thigh_x" type="hinge" axis="1 0 0" damping="50" armature="0.01"/>
         <geom name="right_thigh_capsule0" mass="4.5" type="capsule" fromto="0 0 -0.06 0 0 -0.36" size="0.055"/>
         <body name="right_shin" pos="0 0 -0.421546">
-          <joint name="right_shin" type="hinge" axis="0 -1 0" damping="50" limited="true" range="-3.1 0.3"/>
+          <joint name="right_shin" type="hinge" axis="0 -1 0" damping="50" armature="0.01" limited="true" range="-3.1 0.3"/>
           <geom name="right_shin_capsule0" mass="3" type="capsule" fromto="0 0 -0.045 0 0 -0.355" size="0.05"/>
           <body name="right_foot" pos="0 0 -0.40987">
-            <joint name="right_foot_z" type="hinge" axis="0 0 1" damping="40"/>
-            <joint name="right_foot_x" type="hinge" axis="1 0 0" damping="40"/>
-            <joint name="right_foot_y" type="hinge" axis="0 1 0" damping="40"/>
+            <joint name="right_foot_z" type="hinge" axis="0 0 1" damping="40" armature="0.01"/>
+            <joint name="right_foot_x" type="hinge" axis="1 0 0" damping="40" armature="0.01"/>
+            <joint name="right_foot_y" type="hinge" axis="0 1 0" damping="40" armature="0.01"/>
             <geom name="right_foot_box0" mass="1" type="box" pos="0.045 0 -0.0225" size="0.0885 0.045 0.0275"/>
           </body>
         </body>
       </body>
       <body name="left_thigh" pos="0 0.084887 0">
-        <joint name="left_thigh_y" type="hinge" axis="0 1 0" damping="50"/>
-        <joint name="left_thigh_z" type="hinge" axis="0 0 1" damping="50"/>
-        <joint name="left_thigh_x" type="hinge" axis="1 0 0" damping="50"/>
+        <joint name="left_thigh_y" type="hinge" axis="0 1 0" damping="50" armature="0.01"/>
+        <joint name="left_thigh_z" type="hinge" axis="0 0 1" damping="50" armature="0.01"/>
+        <joint name="left_thigh_x" type="hinge" axis="1 0 0" damping="50" armature="0.01"/>
         <geom name="left_thigh_capsule0" mass="4.5" type="capsule" fromto="0 0 -0.06 0 0 -0.36" size="0.055"/>
         <body name="left_shin" pos="0 0 -0.421546">
-          <joint name="left_shin" type="hinge" axis="0 -1 0" damping="50" limited="true" range="-3.1 0.3"/>
+          <joint name="left_shin" type="hinge" axis="0 -1 0" damping="50" armature="0.01" limited="true" range="-3.1 0.3"/>
           <geom name="left_shin_capsule0" mass="3" type="capsule" fromto="0 0 -0.045 0 0 -0.355" size="0.05"/>
           <body name="left_foot" pos="0 0 -0.40987">
-            <joint name="left_foot_z" type="hinge" axis="0 0 1" damping="40"/>
-            <joint name="left_foot_x" type="hinge" axis="1 0 0" damping="40"/>
-            <joint name="left_foot_y" type="hinge" axis="0 1 0" damping="40"/>
+            <joint name="left_foot_z" type="hinge" axis="0 0 1" damping="40" armature="0.01"/>
+            <joint name="left_foot_x" type="hinge" axis="1 0 0" damping="40" armature="0.01"/>
+            <joint name="left_foot_y" type="hinge" axis="0 1 0" damping="40" armature="0.01"/>
             <geom name="left_foot_box0" mass="1" type="box" pos="0.045 0 -0.0225" size="0.0885 0.045 0.0275"/>
           </body>
         </body>

@@ -59,7 +59,7 @@ def _geom_local_points(skeleton: Skeleton) -> list[np.ndarray]:
                 pts.append(c), radii.append(g.size[0])
             elif g.kind == "capsule":
                 r, half = g.size
-                pts += [[*c, 0, 0, half], c - [0, 0, half]]
+                pts += [c + np.array([0.0, 0.0, half]), c - np.array([0.0, 0.0, half])]
                 radii += [r, r]
             else:
                 signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T

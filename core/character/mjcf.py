@@ -6,6 +6,12 @@ the stiffness is a MuJoCo `position` actuator (torque = kp * (target - q), clipp
 DeepMimic torque limit) and the damping kd is *joint damping*, which both MuJoCo's Euler
 integrator and Brax's generalized pipeline integrate implicitly. Explicit kd would be unstable
 on the light feet and hands at 480 Hz (kd / inertia * dt >> 2 for a 1 kg foot).
+Brax integrates damping implicitly only with its exact mass-matrix inverse, so the file sets
+Brax's `matrix_inv_iterations` to 0. Two more settings came from the drop test
+(tests/test_physics.py): a small armature on every hinge (rotor inertia, which stops the 1 kg
+feet chattering against the floor under kp = 400) and stiffer contacts (solref time constant
+5 ms instead of 20 ms: a 0.3 m drop sinks 0.2 mm instead of 3 cm; it needs a physics step
+<= 2.5 ms).
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ from core.character.skeleton import SKELETON, Geom, Link, Skeleton
 HUMANOID_XML = Path(__file__).with_name("humanoid.xml")
 PHYSICS_TIMESTEP = 1.0 / 480.0  # [s]; the paper's Brax setup (16 substeps per 30 Hz control)
 STANDING_ROOT_HEIGHT = 0.8815  # [m] pelvis height with all angles zero and soles on the floor
+
+HINGE_ARMATURE = 0.01  # [kg m^2] rotor inertia added to every hinge, for stability
+CONTACT_SOLREF = (0.005, 1.0)  # MuJoCo solref: contact time constant [s], damping ratio
 
 # Collision filtering: the body's geoms touch the floor (and thrown objects) but not each other.
 BODY_CONTYPE, BODY_CONAFFINITY = 2, 1
@@ -55,7 +64,7 @@ def _joints_xml(link: Link) -> list[str]:
         if link.joint_range is not None:
             limit = f' limited="true" range="{_fmt(link.joint_range)}"'
         out.append(f'<joint name="{name}" type="hinge" axis="{_fmt(axis)}" '
-                   f'damping="{link.kd:g}"{limit}/>')
+                   f'damping="{link.kd:g}" armature="{HINGE_ARMATURE:g}"{limit}/>')
     return out
 
 
@@ -92,9 +101,12 @@ def mjcf_xml(skeleton: Skeleton = SKELETON, timestep: float = PHYSICS_TIMESTEP) 
         '<mujoco model="insactor_humanoid">',
         '  <compiler angle="radian" inertiafromgeom="true"/>',
         f'  <option timestep="{timestep:.9g}" gravity="0 0 -9.81"/>',
+        "  <custom>",
+        '    <numeric name="matrix_inv_iterations" data="0"/>',
+        "  </custom>",
         "  <default>",
         f'    <geom contype="{BODY_CONTYPE}" conaffinity="{BODY_CONAFFINITY}" condim="3" '
-        'friction="1 0.005 0.0001"/>',
+        f'friction="1 0.005 0.0001" solref="{_fmt(CONTACT_SOLREF)}"/>',
         "  </default>",
         "  <worldbody>",
         f'    <geom name="floor" type="plane" size="40 40 0.1" contype="{FLOOR_CONTYPE}" '

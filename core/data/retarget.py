@@ -82,23 +82,28 @@ def sample_root_and_joints(kf: Keyframes, times: np.ndarray):
     return root_pos, root_quat, joint_quats, hinges
 
 
-def keyframes_to_q(kf: Keyframes, seconds: float | None = None, fps: float = FPS,
-                   skeleton: Skeleton = SKELETON) -> np.ndarray:
+def pose_to_q(root_pos: np.ndarray, root_quat: np.ndarray, joint_quats: np.ndarray,
+              hinges: np.ndarray, skeleton: Skeleton = SKELETON) -> np.ndarray:
+    """q (T, 35) from poses in our frame: root (T, 3), (T, 4), joint rotations (T, 8, 4) and
+    hinge angles (T, 4) in clip order. Each spherical rotation becomes its link's three hinge
+    angles; hinge angles are unwrapped in time (the outer Euler angles live in (-pi, pi])."""
+    q = np.zeros((len(root_pos), skeleton.q_size))
+    q[:, 0:3], q[:, 3:7] = root_pos, root_quat
+    for k, name in enumerate(spherical_links()):
+        index = skeleton.index(name)
+        angles = matrix_to_euler(quat_to_matrix(joint_quats[:, k]), skeleton.links[index].axes)
+        q[:, skeleton.q_slices[index]] = angles
+    for k, name in enumerate(hinge_links()):
+        q[:, skeleton.q_slices[skeleton.index(name)].start] = hinges[:, k]
+    q[:, 7:] = np.unwrap(q[:, 7:], axis=0)
+    return q
+
+
+def keyframes_to_q(kf: Keyframes, seconds: float | None = None, fps: float = FPS) -> np.ndarray:
     """q (T, 35) sampled at exactly `fps` from t = 0 for `seconds` (default: the clip)."""
     seconds = kf.duration if seconds is None else seconds
     times = np.arange(int(np.floor(seconds * fps + 1e-6)) + 1) / fps
-    root_pos, root_quat, joint_quats, hinges = sample_root_and_joints(kf, times)
-    q = np.zeros((len(times), skeleton.q_size))
-    q[:, 0:3], q[:, 3:7] = root_pos, root_quat
-    for k, name in enumerate(spherical_links()):
-        link = skeleton.links[skeleton.index(name)]
-        angles = matrix_to_euler(quat_to_matrix(joint_quats[:, k]), link.axes)
-        q[:, skeleton.q_slices[skeleton.index(name)]] = angles
-    for k, name in enumerate(hinge_links()):
-        q[:, skeleton.q_slices[skeleton.index(name)].start] = hinges[:, k]
-    # Outer Euler angles live in (-pi, pi]: remove 2 pi jumps so angles are continuous in time.
-    q[:, 7:] = np.unwrap(q[:, 7:], axis=0)
-    return q
+    return pose_to_q(*sample_root_and_joints(kf, times))
 
 
 def middle_angle_extent(clips: list[Keyframes]) -> dict[str, dict[str, float]]:

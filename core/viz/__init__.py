@@ -1,0 +1,1 @@
+"""Viser visualisation: the humanoid drawer, clip playback and still renders."""
