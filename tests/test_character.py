@@ -16,8 +16,6 @@ from core.character.mjcf import STANDING_ROOT_HEIGHT, load_brax, load_mujoco, mj
 from core.character.skeleton import SKELETON
 from core.data.deepmimic import (
     CLIP_FILES,
-    CLIP_JOINTS,
-    Y_UP_TO_Z_UP,
     pybullet_motion_dir,
     read_clip,
     spherical_links,
@@ -92,57 +90,27 @@ def test_actuators_carry_deepmimic_gains():
     assert model.actuator_trnid[:, 0].tolist() == list(range(1, 29))  # hinge j drives joint j
 
 
-def test_forward_kinematics_matches_pybullet_on_clip_frames():
-    pybullet = pytest.importorskip("pybullet")
-    import pybullet_data
+def fk_errors_against_pybullet(frames_per_clip: int) -> tuple[float, float, int]:
+    """Largest link position [m] and rotation [rad] error of our FK against pybullet's."""
+    from core.character.pybullet_reference import pybullet_link_frames
 
-    client = pybullet.connect(pybullet.DIRECT)
-    try:
-        body = pybullet.loadURDF(f"{pybullet_data.getDataPath()}/humanoid/humanoid.urdf",
-                                 globalScaling=0.25, physicsClientId=client)
-        joint_index = {
-            pybullet.getJointInfo(body, j, physicsClientId=client)[1].decode(): j
-            for j in range(pybullet.getNumJoints(body, physicsClientId=client))
-        }
-        to_z_up = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)
-        pos_errors, rot_errors, frames_checked = [], [], 0
-        for _, frames, q in sample_poses():
-            pos, rot = forward_kinematics(q)
-            for n, frame in enumerate(frames):
-                w, x, y, z = frame[4:8]
-                pybullet.resetBasePositionAndOrientation(body, frame[1:4], [x, y, z, w],
-                                                         physicsClientId=client)
-                col = 8
-                for joint, size in CLIP_JOINTS:
-                    v = frame[col:col + size]
-                    col += size
-                    if size == 4:  # pybullet quaternions are x, y, z, w
-                        pybullet.resetJointStateMultiDof(body, joint_index[joint],
-                                                         [v[1], v[2], v[3], v[0]],
-                                                         physicsClientId=client)
-                    else:
-                        pybullet.resetJointState(body, joint_index[joint], v[0],
-                                                 physicsClientId=client)
-                for i, link in enumerate(SKELETON.links):
-                    if link.parent is None:
-                        pb_pos, pb_orn = pybullet.getBasePositionAndOrientation(
-                            body, physicsClientId=client)
-                    else:
-                        state = pybullet.getLinkState(body, joint_index[link.source_joint],
-                                                      computeForwardKinematics=True,
-                                                      physicsClientId=client)
-                        pb_pos, pb_orn = state[4], state[5]  # URDF link frame = joint origin
-                    pos_errors.append(np.linalg.norm(to_z_up @ np.array(pb_pos) - pos[n, i]))
-                    pb_quat = np.array([pb_orn[3], *pb_orn[:3]])
-                    pb_quat = quat_mul(quat_mul(Y_UP_TO_Z_UP, pb_quat), quat_conj(Y_UP_TO_Z_UP))
-                    rot_errors.append(np.linalg.norm(
-                        quat_to_rotvec(quat_mul(pb_quat, quat_conj(rot[n, i])))))
-                frames_checked += 1
-    finally:
-        pybullet.disconnect(client)
+    pos_error, rot_error, count = 0.0, 0.0, 0
+    for _, frames, q in sample_poses(frames_per_clip):
+        pos, rot = forward_kinematics(q)
+        pb_pos, pb_rot = pybullet_link_frames(frames)
+        pos_error = max(pos_error, float(np.linalg.norm(pb_pos - pos, axis=-1).max()))
+        rel = quat_to_rotvec(quat_mul(pb_rot, quat_conj(rot)))
+        rot_error = max(rot_error, float(np.linalg.norm(rel, axis=-1).max()))
+        count += len(frames)
+    return pos_error, rot_error, count
+
+
+def test_forward_kinematics_matches_pybullet_on_clip_frames():
+    pytest.importorskip("pybullet")
+    pos_error, rot_error, frames_checked = fk_errors_against_pybullet(frames_per_clip=10)
     assert frames_checked >= 100
-    assert max(pos_errors) < 0.005
-    assert max(rot_errors) < 1e-4
+    assert pos_error < 0.005
+    assert rot_error < 1e-4
 
 
 def test_spherical_decomposition_reproduces_clip_rotations():

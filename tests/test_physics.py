@@ -34,7 +34,7 @@ def simulate(system, q0: np.ndarray, targets: np.ndarray, control_steps: int):
 
 def test_timestep_is_480_hz():
     assert load_brax().opt.timestep == pytest.approx(PHYSICS_TIMESTEP)
-    assert PHYSICS_TIMESTEP * SUBSTEPS == pytest.approx(1 / 30)
+    assert pytest.approx(1 / 30) == PHYSICS_TIMESTEP * SUBSTEPS
 
 
 def test_dropped_humanoid_comes_to_rest_on_the_floor():

@@ -56,7 +56,8 @@ def cycle_shift(kf: Keyframes) -> tuple[float, np.ndarray, np.ndarray]:
 
 
 def sample_root_and_joints(kf: Keyframes, times: np.ndarray):
-    """Interpolated root and joint rotations at absolute times (T,) [s], loops continued.
+    """Interpolated root and joint rotations at absolute times (T,) [s], loops continued,
+    and the phase (T,) in [0, 1) of each time within its cycle.
 
     Past the end, a "wrap" clip repeats with its root moved each cycle by the planar
     transform taking the first frame's heading frame to the last frame's; other clips hold
@@ -70,6 +71,7 @@ def sample_root_and_joints(kf: Keyframes, times: np.ndarray):
         cycle = np.zeros(len(times), dtype=int)
         local_t = np.clip(times, 0.0, duration)
     root_pos, root_quat, joint_quats, hinges = _interpolate(kf, local_t)
+    phase = local_t / duration
     turn, start, end = cycle_shift(kf)
     for k in sorted(set(cycle.tolist()) - {0}):
         rows = cycle == k
@@ -79,7 +81,7 @@ def sample_root_and_joints(kf: Keyframes, times: np.ndarray):
             pos = quat_rotate(spin, pos - start) + end
             quat = quat_mul(spin, quat)
         root_pos[rows], root_quat[rows] = pos, quat
-    return root_pos, root_quat, joint_quats, hinges
+    return (root_pos, root_quat, joint_quats, hinges), phase
 
 
 def pose_to_q(root_pos: np.ndarray, root_quat: np.ndarray, joint_quats: np.ndarray,
@@ -99,11 +101,29 @@ def pose_to_q(root_pos: np.ndarray, root_quat: np.ndarray, joint_quats: np.ndarr
     return q
 
 
+def seam_mismatch(kf: Keyframes) -> np.ndarray:
+    """Hinge angles (28,) [rad] at the start of a cycle minus those at its end, wrapped."""
+    ends = [0, -1]
+    q = pose_to_q(kf.root_pos[ends], kf.root_quat[ends], kf.joint_quats[ends],
+                  kf.hinge_angles[ends])
+    return np.angle(np.exp(1j * (q[0, 7:] - q[1, 7:])))
+
+
 def keyframes_to_q(kf: Keyframes, seconds: float | None = None, fps: float = FPS) -> np.ndarray:
-    """q (T, 35) sampled at exactly `fps` from t = 0 for `seconds` (default: the clip)."""
+    """q (T, 35) sampled at exactly `fps` from t = 0 for `seconds` (default: the clip).
+
+    The clips' loops do not close exactly (joint angles differ by up to 0.57 rad between a
+    cycle's last and first frame), so a looping clip's hinge angles get a linear ramp over
+    each cycle that cancels the mismatch: angles are continuous across seams.
+    """
     seconds = kf.duration if seconds is None else seconds
-    times = np.arange(int(np.floor(seconds * fps + 1e-6)) + 1) / fps
-    return pose_to_q(*sample_root_and_joints(kf, times))
+    # A clip's duration is a float sum of frame times; allow 1/3 ms of rounding at the end.
+    times = np.arange(int(np.floor(seconds * fps + 1e-2)) + 1) / fps
+    pose, phase = sample_root_and_joints(kf, times)
+    q = pose_to_q(*pose)
+    if kf.loop:
+        q[:, 7:] += phase[:, None] * seam_mismatch(kf)
+    return q
 
 
 def middle_angle_extent(clips: list[Keyframes]) -> dict[str, dict[str, float]]:
