@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
-.PHONY: demo test data lint bench-character docs-images clean-venv
+.PHONY: demo test data lint bench-character docs-images train-tracker clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,8 +32,12 @@ lint: $(INSTALLED)
 bench-character: $(INSTALLED)
 	$(PY) -m bench.character
 
+train-tracker: $(INSTALLED)
+	$(PY) -m core.skills.train --export checkpoints/tracker
+
 docs-images: $(INSTALLED)
 	$(PY) -m core.viz.render_character docs/images/humanoid.png
+	$(PY) -m core.viz.render_character docs/images/walk.png --clip walk --frame 18
 
 clean-venv:
 	rm -rf $(VENV)

@@ -20,23 +20,28 @@ from core.character.skeleton import SKELETON, Geom, Link, Skeleton
 HUMANOID_PREFIX = "/humanoid"  # the main (simulated or played-back) character
 GHOST_PREFIX = "/ghost"  # a translucent preview of a plan
 GROUND_NODE = "/ground"
+FILL_LIGHT_NODE = "/lights/fill"
 
 Rgb = tuple[int, int, int]  # sRGB, 0-255 per channel
 
 # A soft mannequin palette; the character's right side is warm and its left side cool, so
 # the gait reads at a glance (the character's left is +y).
-TORSO_COLOR: Rgb = (86, 104, 150)
+TORSO_COLOR: Rgb = (98, 116, 170)
 HEAD_COLOR: Rgb = (236, 210, 178)
 RIGHT_COLOR: Rgb = (226, 132, 94)
 LEFT_COLOR: Rgb = (96, 168, 190)
-GHOST_COLOR: Rgb = (150, 190, 255)
+GHOST_COLOR: Rgb = (150, 190, 255)  # with GHOST_OPACITY, for a plan preview
+GHOST_OPACITY = 0.35
 
 FLOOR_COLOR: Rgb = (236, 236, 230)
 GRID_CELL_COLOR: Rgb = (205, 205, 198)
 GRID_SECTION_COLOR: Rgb = (160, 160, 152)
+FLOOR_FADE_DISTANCE = 25.0  # [m] from the camera
+SKY_LIGHT_COLOR: Rgb = (255, 255, 255)
+GROUND_LIGHT_COLOR: Rgb = (160, 150, 140)  # light bounced off the warm grey floor
 
 # Tessellation: fine enough to look round at full-screen size, small enough that all 13
-# meshes (about 10k vertices) reach a new browser tab instantly.
+# meshes (about 8k vertices) reach a new browser tab instantly.
 _CAPSULE_COUNT = (24, 24)  # trimesh (latitude, longitude) segments
 _SPHERE_SUBDIVISIONS = 3  # icosphere: 642 vertices; its poles hit the exact radius
 
@@ -163,12 +168,16 @@ class HumanoidDrawer:
         self._root.remove()
 
 
-def setup_stage(server: viser.ViserServer, floor_size: float = 40.0) -> viser.GridHandle:
-    """+Z up, default lights with shadows, and a light floor with a 0.5 m / 1 m grid.
+def setup_stage(server: viser.ViserServer) -> viser.GridHandle:
+    """+Z up, lights, and an endless light floor with a 0.5 m / 1 m grid.
 
-    Args:
-        floor_size: side of the square floor centred at the origin [m]; the longest clips
-            (10 s of running) stay well inside 40 m.
+    Lighting is Viser's default key light (casting shadows) plus a sky/floor hemisphere fill
+    instead of Viser's default environment map: the map is an image each browser fetches
+    after connecting, so pictures taken early and late differed, and without it the scene
+    looks the same from the first frame.
+
+    The floor follows the camera and fades out with distance, so it never ends however far
+    a clip travels (10 s of running covers 29 m).
 
     Returns:
         The floor's handle (node `GROUND_NODE`).
@@ -176,11 +185,13 @@ def setup_stage(server: viser.ViserServer, floor_size: float = 40.0) -> viser.Gr
     server.scene.set_up_direction("+z")
     server.scene.configure_default_lights(enabled=True, cast_shadow=True)
     server.scene.configure_environment_map(None)
+    server.scene.add_light_hemisphere(FILL_LIGHT_NODE, sky_color=SKY_LIGHT_COLOR,
+                                      ground_color=GROUND_LIGHT_COLOR, intensity=3.0)
     return server.scene.add_grid(
         GROUND_NODE,
-        width=floor_size,
-        height=floor_size,
         plane="xy",
+        infinite_grid=True,
+        fade_distance=FLOOR_FADE_DISTANCE,
         cell_size=0.5,
         cell_color=GRID_CELL_COLOR,
         section_size=1.0,

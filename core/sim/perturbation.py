@@ -1,0 +1,63 @@
+"""The paper's perturbation: a 2 kg, 0.2 m box thrown at the character every second.
+
+Each throw starts 2 m from the pelvis (horizontally, in a random direction) at a random height
+of 0 to 1 m above it, and flies at 5 m/s on a ballistic arc that passes through the pelvis
+(the launch velocity compensates for gravity over the flight time). The box is a real body of
+the simulation (`SimConfig(projectile=True)`) and collides with the humanoid and the floor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from core.character.skeleton import SKELETON
+from core.sim.simulator import SimConfig, init
+
+GRAVITY = 9.81  # [m/s^2]
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    """How boxes are thrown."""
+
+    interval_s: float = 1.0  # time between throws [s]
+    distance_m: float = 2.0  # horizontal launch distance from the pelvis [m]
+    max_height_m: float = 1.0  # launch height above the pelvis, uniform in [0, this] [m]
+    speed_m_s: float = 5.0  # launch speed [m/s]
+
+
+def throw(config: PerturbationConfig, key: jax.Array, target: jax.Array
+          ) -> tuple[jax.Array, jax.Array]:
+    """Box q (7,) and qd (6,) for a throw at world point `target` (3,) [m]."""
+    direction_key, height_key = jax.random.split(key)
+    angle = jax.random.uniform(direction_key, (), minval=-jnp.pi, maxval=jnp.pi)
+    height = jax.random.uniform(height_key, (), minval=0.0, maxval=config.max_height_m)
+    start = target + jnp.array([config.distance_m * jnp.cos(angle),
+                                config.distance_m * jnp.sin(angle), height])
+    offset = target - start
+    flight_time = jnp.linalg.norm(offset) / config.speed_m_s
+    velocity = offset / flight_time + jnp.array([0.0, 0.0, 0.5 * GRAVITY * flight_time])
+    box_q = jnp.concatenate([start, jnp.array([1.0, 0.0, 0.0, 0.0])])
+    return box_q, jnp.concatenate([velocity, jnp.zeros(3)])
+
+
+def launch(sim: SimConfig, sys: Any, state: Any, config: PerturbationConfig,
+           key: jax.Array) -> Any:
+    """The state with the box relaunched at the humanoid's pelvis (everything else kept)."""
+    if not sim.projectile:
+        raise ValueError("throwing boxes needs SimConfig(projectile=True)")
+    box_q, box_qd = throw(config, key, state.q[:3])
+    q = state.q.at[SKELETON.q_size:].set(box_q)
+    qd = state.qd.at[SKELETON.qd_size:].set(box_qd)
+    return init(sim, sys, q, qd)
+
+
+def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float) -> jax.Array:
+    """Whether control step `step` (counting from 0) starts a throw: every interval, from
+    the first interval on (not at t = 0)."""
+    period = jnp.maximum(jnp.round(config.interval_s * control_hz), 1).astype(jnp.int32)
+    return (step > 0) & (step % period == 0)

@@ -1,0 +1,113 @@
+"""Pure `init` / `step` for the humanoid on a Brax pipeline, with PD control at 30 Hz.
+
+The physics state is Brax's immutable pipeline state; `control_step` holds one set of PD
+targets for `substeps` physics steps inside `lax.scan`, so a whole rollout is one jit-able,
+differentiable function. The system is passed explicitly everywhere.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from core.character.mjcf import mjcf_xml
+from core.character.skeleton import SKELETON
+
+PIPELINES = ("generalized", "positional", "spring", "mjx")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """How the character is simulated."""
+
+    control_hz: float = 30.0  # PD targets change this often [Hz] (the motion frame rate)
+    substeps: int = 16  # physics steps per control step: 16 -> 480 Hz, the paper's rate
+    pipeline: str = "generalized"  # Brax pipeline; see docs/physics.md for the comparison
+    projectile: bool = False  # include the 2 kg thrown box (perturbation runs)
+
+    @property
+    def physics_dt(self) -> float:
+        """[s] one physics step."""
+        return 1.0 / (self.control_hz * self.substeps)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> SimConfig:
+        return cls(**json.loads(text))
+
+
+@functools.lru_cache(maxsize=8)
+def load_system(config: SimConfig = SimConfig()) -> Any:
+    """The Brax `System` for `config` (built once per config)."""
+    from brax.io import mjcf
+
+    if config.pipeline not in PIPELINES:
+        raise ValueError(f"unknown pipeline {config.pipeline!r}; choose from {PIPELINES}")
+    return mjcf.loads(mjcf_xml(timestep=config.physics_dt, projectile=config.projectile))
+
+
+def pipeline_module(config: SimConfig) -> Any:
+    """The Brax pipeline module (with `init(sys, q, qd)` and `step(sys, state, act)`)."""
+    import importlib
+
+    return importlib.import_module(f"brax.{config.pipeline}.pipeline")
+
+
+def init(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> Any:
+    """Pipeline state from generalized coordinates q (nq,) and velocities qd (nv,)."""
+    return pipeline_module(config).init(sys, q, qd)
+
+
+def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array) -> Any:
+    """Advance one control period (1 / control_hz s) holding PD targets (28,) [rad]."""
+    step = pipeline_module(config).step
+
+    def physics_step(s, _):
+        return step(sys, s, targets), None
+
+    state, _ = jax.lax.scan(physics_step, state, None, length=config.substeps)
+    return state
+
+
+def humanoid_q(state: Any) -> jax.Array:
+    """The humanoid's q (35,) out of a pipeline state (which may also hold the box)."""
+    return state.q[..., : SKELETON.q_size]
+
+
+def humanoid_qd(state: Any) -> jax.Array:
+    """The humanoid's qd (34,) out of a pipeline state."""
+    return state.qd[..., : SKELETON.qd_size]
+
+
+def link_frames(state: Any) -> tuple[jax.Array, jax.Array]:
+    """The humanoid's link positions (13, 3) [m] and rotations (13, 4) wxyz from Brax."""
+    n = SKELETON.num_links
+    return state.x.pos[..., :n, :], state.x.rot[..., :n, :]
+
+
+def link_velocities(state: Any) -> tuple[jax.Array, jax.Array]:
+    """The humanoid's link linear (13, 3) [m/s] and angular (13, 3) [rad/s] velocities,
+    world frame, at the link origins."""
+    n = SKELETON.num_links
+    return state.xd.vel[..., :n, :], state.xd.ang[..., :n, :]
+
+
+def standing_state(config: SimConfig, sys: Any) -> Any:
+    """At rest, all angles zero, soles on the floor (the box, if any, parked far away)."""
+    from core.character.mjcf import STANDING_ROOT_HEIGHT
+
+    q = jnp.zeros(sys.q_size()).at[2].set(STANDING_ROOT_HEIGHT).at[3].set(1.0)
+    if config.projectile:
+        q = q.at[SKELETON.q_size:].set(jnp.array(PARKED_PROJECTILE_Q))
+    return init(config, sys, q, jnp.zeros(sys.qd_size()))
+
+
+# Where the box waits between throws: far off and on the floor, so it never interferes.
+PARKED_PROJECTILE_Q = (50.0, 50.0, 0.1, 1.0, 0.0, 0.0, 0.0)

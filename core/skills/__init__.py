@@ -1,0 +1,1 @@
+"""The low-level skill tracker: a CVAE over (state, next target) trained through physics."""

@@ -1,0 +1,71 @@
+"""Reference motions for the tracker, as flat arrays the training loop can index in JAX.
+
+Every library clip (mirrored ones included) is laid end to end: looping clips extended to
+`loop_seconds`, one-shot clips as they are. A window of `length` frames starting at a valid
+index never crosses into the next clip.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from core.data.library import MotionLibrary
+from core.skills.observation import LinkState
+from core.skills.tracker import Normalizer, sim_features
+
+
+class ReferenceBank(NamedTuple):
+    """Concatenated reference frames (N = all frames of all clips)."""
+
+    q: jax.Array  # (N, 35)
+    qd: jax.Array  # (N, 34)
+    links: LinkState  # (N, 13, ...) world-frame link states
+    clip_id: jax.Array  # (N,) int32, index into `names`
+    names: tuple[str, ...]
+
+    def window(self, start: jax.Array, length: int) -> tuple[jax.Array, jax.Array, LinkState]:
+        """q (length, 35), qd (length, 34) and link states of frames start .. start+length-1."""
+        idx = start + jnp.arange(length)
+        return self.q[idx], self.qd[idx], jax.tree.map(lambda x: x[idx], self.links)
+
+
+def build_bank(library: MotionLibrary, loop_seconds: float = 10.0,
+               names: tuple[str, ...] | None = None) -> ReferenceBank:
+    """All clips (or `names`) end to end, float32."""
+    names = names or library.names
+    parts = []
+    for i, name in enumerate(names):
+        m = library.motion(name, loop_seconds if library.is_loop(name) else None)
+        parts.append((m.q, m.qd, m.link_pos, m.link_rot, m.link_vel, m.link_ang_vel,
+                      np.full(m.num_frames, i)))
+    q, qd, pos, rot, vel, ang, clip = (np.concatenate(x) for x in zip(*parts, strict=True))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return ReferenceBank(f32(q), f32(qd), LinkState(f32(pos), f32(rot), f32(vel), f32(ang)),
+                         jnp.asarray(clip, jnp.int32), tuple(names))
+
+
+def window_starts(bank: ReferenceBank, length: int) -> np.ndarray:
+    """Every frame index from which `length` frames stay inside one clip."""
+    clip = np.asarray(bank.clip_id)
+    n = len(clip)
+    starts = np.arange(max(n - length + 1, 0))
+    return starts[clip[starts] == clip[starts + length - 1]]
+
+
+def normalizer_from_bank(bank: ReferenceBank) -> Normalizer:
+    """Input statistics of reference states observed in their own heading frame (the state
+    a well-tracking character is in), with a floor on the std for constant features."""
+    sim = jax.tree.map(lambda x: x[:-1], bank.links)
+    target = jax.tree.map(lambda x: x[1:], bank.links)
+    sim_in, target_in = jax.vmap(sim_features)(sim, target, bank.q[:-1], bank.qd[:-1])
+
+    def stats(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return x.mean(axis=0), jnp.maximum(x.std(axis=0), 0.05)
+
+    sim_mean, sim_std = stats(sim_in)
+    target_mean, target_std = stats(target_in)
+    return Normalizer(sim_mean, sim_std, target_mean, target_std)

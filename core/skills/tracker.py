@@ -1,0 +1,93 @@
+"""Closed-loop skill tracking: one control step of (encode, decode, simulate) (Algorithm 1).
+
+    z_t  = encoder(sim state s_t, planned / reference state s*_{t+1})
+    a_t  = decoder(s_t, z_t)                 PD targets = sim joint angles + a_t
+    s_t+1 = physics(s_t, a_t)                16 Brax substeps at 480 Hz
+
+Training, evaluation and the live actor all run this same function.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from core.sim.simulator import (
+    SimConfig,
+    control_step,
+    humanoid_q,
+    humanoid_qd,
+    link_frames,
+    link_velocities,
+)
+from core.skills.model import SkillCVAE, kl_to_standard_normal, reparameterize
+from core.skills.observation import LinkState, observe
+
+
+class Normalizer(NamedTuple):
+    """Fixed input statistics (computed from the motion library) for the CVAE's inputs."""
+
+    sim_mean: jax.Array  # (251,)
+    sim_std: jax.Array  # (251,)
+    target_mean: jax.Array  # (195,)
+    target_std: jax.Array  # (195,)
+
+
+class StepInfo(NamedTuple):
+    """What one tracking step produced, for losses and logging."""
+
+    pd_targets: jax.Array  # (28,) [rad]
+    z: jax.Array  # (latent,)
+    kl: jax.Array  # () nats
+
+
+def sim_link_state(state: Any) -> LinkState:
+    """The humanoid's world-frame link states from a Brax pipeline state."""
+    pos, rot = link_frames(state)
+    vel, ang = link_velocities(state)
+    return LinkState(pos, rot, vel, ang)
+
+
+def sim_features(sim: LinkState, target: LinkState, q: jax.Array, qd: jax.Array
+                 ) -> tuple[jax.Array, jax.Array]:
+    """Unnormalised CVAE inputs: sim (251,) = link features + joint angles + joint rates,
+    target (195,) = next target link features, all in the sim heading frame."""
+    sim_obs, target_obs = observe(sim, target)
+    return jnp.concatenate([sim_obs, q[7:], qd[6:]], axis=-1), target_obs
+
+
+def normalized_inputs(norm: Normalizer, sim: LinkState, target: LinkState, q: jax.Array,
+                      qd: jax.Array) -> tuple[jax.Array, jax.Array]:
+    sim_in, target_in = sim_features(sim, target, q, qd)
+    return (sim_in - norm.sim_mean) / norm.sim_std, (target_in - norm.target_mean) / norm.target_std
+
+
+def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: LinkState,
+           key: jax.Array | None) -> StepInfo:
+    """PD targets for tracking `target` from `state`; z is sampled when `key` is given,
+    the posterior mean otherwise."""
+    q, qd = humanoid_q(state), humanoid_qd(state)
+    sim_in, target_in = normalized_inputs(norm, sim_link_state(state), target, q, qd)
+    mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
+    z = mean if key is None else reparameterize(key, mean, log_var)
+    offsets = model.apply(params, sim_in, z, method=SkillCVAE.decode)
+    return StepInfo(q[7:] + offsets, z, kl_to_standard_normal(mean, log_var))
+
+
+def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
+                 z: jax.Array) -> jax.Array:
+    """PD targets (28,) [rad] for a given skill z (e.g. sampled from the prior)."""
+    q, qd = humanoid_q(state), humanoid_qd(state)
+    sim = sim_link_state(state)
+    sim_in, _ = normalized_inputs(norm, sim, sim, q, qd)
+    return q[7:] + model.apply(params, sim_in, z, method=SkillCVAE.decode)
+
+
+def track(sim_config: SimConfig, sys: Any, model: SkillCVAE, params: Any, norm: Normalizer,
+          state: Any, target: LinkState, key: jax.Array | None) -> tuple[Any, StepInfo]:
+    """One closed-loop control step towards `target` (the next planned frame)."""
+    info = policy(model, params, norm, state, target, key)
+    return control_step(sim_config, sys, state, info.pd_targets), info
+

@@ -1,0 +1,253 @@
+"""Train the skill CVAE by back-propagating through Brax (DiffMimic-style, no RL).
+
+    .venv/bin/python -m core.skills.train [--iterations N] [--run-dir runs/tracker] [--export]
+
+Each iteration rolls `batch` windows of reference motion (random clips, mirrored included,
+random start frames, small initial-state noise) through the closed loop of `tracker.track`,
+with truncated back-propagation, demo replay (reset to the reference when the mean body
+error exceeds 0.2 m) and global-norm gradient clipping. Loss = tracking terms + lambda KL,
+every term logged by name. The run directory holds resumable state (safetensors) and a
+JSON-lines log; `--export` writes the committed checkpoint (see `core.skills.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization
+from tqdm import tqdm
+
+from core.checkpoint import load_json, load_tensors, save_json, save_tensors
+from core.data.library import load_library
+from core.rotations import rotation_6d
+from core.sim.simulator import SimConfig, init, load_system
+from core.skills.model import SIM_INPUT_SIZE, SkillConfig, SkillCVAE
+from core.skills.observation import STATE_SIZE, LinkState
+from core.skills.references import ReferenceBank, build_bank, normalizer_from_bank, window_starts
+from core.skills.tracker import Normalizer, sim_link_state, track
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper values where it gives them)."""
+
+    iterations: int = 1500  # optimiser steps
+    batch: int = 8  # rollout windows per step (paper: 300 on an A100)
+    window: int = 32  # control steps per rollout window (1.07 s at 30 Hz)
+    truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
+    learning_rate: float = 3e-4  # Adam (paper: 3e-4)
+    grad_clip: float = 0.4  # global-norm clipping (public code: 0.4)
+    replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
+    init_angle_noise: float = 0.02  # [rad] std of the initial joint-angle noise
+    init_rate_noise: float = 0.1  # [rad/s] std of the initial joint-rate noise
+    loop_seconds: float = 10.0  # looping clips are extended to this for sampling
+    pos_weight: float = 1.0  # body position term (public code: 1)
+    rot_weight: float = 0.25  # body 6D rotation term (0.25)
+    vel_weight: float = 0.08  # body linear velocity term (0.08)
+    ang_weight: float = 0.02  # body angular velocity term (0.02)
+    checkpoint_every: int = 25  # save resumable state this often [iterations]
+    seed: int = 0
+
+
+class Metrics(NamedTuple):
+    loss: jax.Array
+    pos: jax.Array
+    rot: jax.Array
+    vel: jax.Array
+    ang: jax.Array
+    kl: jax.Array
+    body_error_m: jax.Array
+    replay_rate: jax.Array
+
+
+def _rms(a: jax.Array, b: jax.Array) -> jax.Array:
+    # The epsilon keeps the gradient of sqrt finite at zero error (REFERENCE.md pitfall).
+    return jnp.sqrt(jnp.mean((a - b) ** 2) + 1e-6)
+
+
+def tracking_terms(sim: LinkState, ref: LinkState) -> tuple[jax.Array, ...]:
+    """Per-step errors: positions, 6D rotations, velocities, angular velocities (world)."""
+    return (_rms(sim.pos, ref.pos), _rms(rotation_6d(sim.rot), rotation_6d(ref.rot)),
+            _rms(sim.vel, ref.vel), _rms(sim.ang, ref.ang))
+
+
+def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
+    """Mean over links of the link-origin distance [m]."""
+    return jnp.mean(jnp.linalg.norm(sim.pos - ref.pos, axis=-1))
+
+
+def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
+                      model: SkillCVAE, bank: ReferenceBank, norm: Normalizer):
+    """loss(params, key, start) -> (scalar, Metrics) for one window starting at `start`."""
+
+    def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
+        q, qd, ref = bank.window(start, config.window + 1)
+        noise_key, key = jax.random.split(key)
+        angle_key, rate_key = jax.random.split(noise_key)
+        q0 = q[0].at[7:].add(config.init_angle_noise * jax.random.normal(angle_key, (28,)))
+        qd0 = qd[0].at[6:].add(config.init_rate_noise * jax.random.normal(rate_key, (28,)))
+        state = init(sim_config, sys, q0, qd0)
+
+        def step(carry, t):
+            state, key = carry
+            key, z_key = jax.random.split(key)
+            target = jax.tree.map(lambda x: x[t + 1], ref)
+            state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
+            sim = sim_link_state(state)
+            terms = tracking_terms(sim, target)
+            error = mean_body_error(sim, target)
+            loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
+                    + config.vel_weight * terms[2] + config.ang_weight * terms[3])
+            # Demo replay: far off the reference, restart from it (no gradient through it).
+            reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
+            ref_state = jax.lax.stop_gradient(init(sim_config, sys, q[t + 1], qd[t + 1]))
+            state = jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state)
+            # Truncated back-propagation through time.
+            cut = (t + 1) % config.truncate_every == 0
+            state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
+            return (state, key), (loss, *terms, info.kl, error, reset)
+
+        _, (loss, pos, rot, vel, ang, kl, error, reset) = jax.lax.scan(
+            step, (state, key), jnp.arange(config.window))
+        total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl)
+        metrics = Metrics(total, pos.mean(), rot.mean(), vel.mean(), ang.mean(), kl.mean(),
+                          error.mean(), reset.mean())
+        return total, metrics
+
+    return rollout_loss
+
+
+class TrainState(NamedTuple):
+    params: Any
+    opt_state: Any
+    iteration: int
+    key: jax.Array
+
+
+def init_params(skill: SkillConfig, seed: int) -> Any:
+    model = SkillCVAE(skill)
+    return model.init(jax.random.PRNGKey(seed), jnp.zeros(SIM_INPUT_SIZE), jnp.zeros(STATE_SIZE))
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(config.grad_clip),
+                       optax.adam(config.learning_rate))
+
+
+def save_run(run_dir: Path, state: TrainState, configs: dict[str, Any]) -> None:
+    """Resumable state: params + optimizer state (safetensors) and progress (JSON)."""
+    tree = {"params": serialization.to_state_dict(state.params),
+            "opt_state": serialization.to_state_dict(state.opt_state),
+            "key": np.asarray(jax.random.key_data(state.key))}
+    save_tensors(run_dir / "state.safetensors", tree)
+    save_json(run_dir / "progress.json", {"iteration": state.iteration, **configs})
+
+
+def load_run(run_dir: Path, template: TrainState) -> TrainState | None:
+    if not (run_dir / "state.safetensors").exists():
+        return None
+    tree = load_tensors(run_dir / "state.safetensors")
+    params = serialization.from_state_dict(template.params, tree["params"])
+    opt_state = serialization.from_state_dict(template.opt_state, tree["opt_state"])
+    iteration = load_json(run_dir / "progress.json")["iteration"]
+    key = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
+    return TrainState(params, opt_state, iteration, key)
+
+
+def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_dir: Path,
+          progress: bool = True) -> TrainState:
+    """Run (or resume) training in `run_dir`; returns the final state."""
+    library = load_library()
+    bank = build_bank(library, config.loop_seconds)
+    norm = normalizer_from_bank(bank)
+    starts = jnp.asarray(window_starts(bank, config.window + 1))
+    sys = load_system(sim_config)
+    model = SkillCVAE(skill)
+    optimizer = make_optimizer(config)
+    loss_fn = make_rollout_loss(config, skill, sim_config, sys, model, bank, norm)
+
+    def batch_loss(params, key):
+        pick_key, roll_key = jax.random.split(key)
+        start = jax.random.choice(pick_key, starts, (config.batch,))
+        losses, metrics = jax.vmap(loss_fn, in_axes=(None, 0, 0))(
+            params, jax.random.split(roll_key, config.batch), start)
+        return losses.mean(), jax.tree.map(jnp.mean, metrics)
+
+    @jax.jit
+    def update(params, opt_state, key):
+        (_, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, key)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics, optax.global_norm(grads)
+
+    params = init_params(skill, config.seed)
+    state = TrainState(params, optimizer.init(params), 0, jax.random.PRNGKey(config.seed + 1))
+    state = load_run(run_dir, state) or state
+    configs = {"train": asdict(config), "skill": asdict(skill), "sim": asdict(sim_config),
+               "library_hash": library.content_hash()}
+    save_json(run_dir / "normalizer.json", {k: np.asarray(v).tolist()
+                                            for k, v in norm._asdict().items()})
+    log_path = run_dir / "log.jsonl"
+    bar = tqdm(total=config.iterations, initial=state.iteration, disable=not progress,
+               desc="tracker", dynamic_ncols=True)
+    params, opt_state, key = state.params, state.opt_state, state.key
+    iteration = state.iteration
+    while iteration < config.iterations:
+        key, step_key = jax.random.split(key)
+        start_time = time.perf_counter()
+        params, opt_state, metrics, grad_norm = update(params, opt_state, step_key)
+        metrics = {k: float(v) for k, v in metrics._asdict().items()}
+        iteration += 1
+        record = {"iteration": iteration, **metrics, "grad_norm": float(grad_norm),
+                  "seconds": time.perf_counter() - start_time, "time": time.time()}
+        with log_path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        bar.set_postfix(loss=f"{metrics['loss']:.3f}", err=f"{metrics['body_error_m']:.3f}",
+                        replay=f"{metrics['replay_rate']:.2f}")
+        bar.update(1)
+        if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
+            save_run(run_dir, TrainState(params, opt_state, iteration, key), configs)
+    bar.close()
+    return TrainState(params, opt_state, iteration, key)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run-dir", type=Path, default=Path("runs/tracker"))
+    parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
+    parser.add_argument("--batch", type=int, default=TrainConfig.batch)
+    parser.add_argument("--window", type=int, default=TrainConfig.window)
+    parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
+    parser.add_argument("--export", type=Path, default=None,
+                        help="after training, write the checkpoint directory here")
+    args = parser.parse_args(argv)
+    config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
+                     window=args.window)
+    skill = replace(SkillConfig(), hidden=tuple(args.hidden))
+    sim_config = replace(SimConfig(), substeps=args.substeps)
+    saved = args.run_dir / "progress.json"
+    if saved.exists():  # resuming: the run's own settings win over the defaults
+        data = load_json(saved)
+        config = replace(TrainConfig(**data["train"]), iterations=args.iterations)
+        skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
+        sim_config = SimConfig(**data["sim"])
+    start = time.perf_counter()
+    state = train(config, skill, sim_config, args.run_dir)
+    print(f"trained to iteration {state.iteration} in {time.perf_counter() - start:.0f} s")
+    if args.export is not None:
+        from core.skills.checkpoint import export_checkpoint
+
+        export_checkpoint(args.run_dir, args.export)
+
+
+if __name__ == "__main__":
+    main()
