@@ -1,8 +1,7 @@
 """Checkpoints as safetensors + config.json: no pickle, loadable from the files alone.
 
-A params pytree (nested dicts of arrays, as Flax makes) is flattened to "a/b/c" keys. Resume
-state (optimizer moments, step counters) uses the same format, so every file in
-checkpoints/ or a run directory is plain tensors plus JSON.
+A params pytree (nested dicts of arrays, as Flax makes) is flattened to "a/b/c" keys, so
+every file in checkpoints/ is plain tensors plus JSON.
 """
 
 from __future__ import annotations

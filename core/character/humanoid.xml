@@ -2,12 +2,12 @@
      do not edit by hand. DeepMimic's humanoid3d at 0.25 scale, +Z up, facing +x. -->
 <mujoco model="insactor_humanoid">
   <compiler angle="radian" inertiafromgeom="true"/>
-  <option timestep="0.00208333333" gravity="0 0 -9.81"/>
+  <option timestep="0.00416666667" gravity="0 0 -9.81" iterations="32"/>
   <custom>
     <numeric name="matrix_inv_iterations" data="0"/>
   </custom>
   <default>
-    <geom contype="2" conaffinity="1" condim="3" friction="1 0.005 0.0001" solref="0.005 1"/>
+    <geom contype="2" conaffinity="1" condim="3" friction="1 0.005 0.0001" solref="0.00833333 1"/>
   </default>
   <worldbody>
     <geom name="floor" type="plane" size="40 40 0.1" contype="1" conaffinity="2"/>

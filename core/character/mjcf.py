@@ -24,11 +24,18 @@ from xml.sax.saxutils import quoteattr
 from core.character.skeleton import SKELETON, Geom, Link, Skeleton
 
 HUMANOID_XML = Path(__file__).with_name("humanoid.xml")
-PHYSICS_TIMESTEP = 1.0 / 480.0  # [s]; the paper's Brax setup (16 substeps per 30 Hz control)
+PHYSICS_TIMESTEP = 1.0 / 240.0  # [s]; 8 substeps per 30 Hz control (paper: 480 Hz; see
+# docs/physics.md for why half that rate)
 STANDING_ROOT_HEIGHT = 0.8815  # [m] pelvis height with all angles zero and soles on the floor
 
 HINGE_ARMATURE = 0.01  # [kg m^2] rotor inertia added to every hinge, for stability
-CONTACT_SOLREF = (0.005, 1.0)  # MuJoCo solref: contact time constant [s], damping ratio
+# Brax's generalized pipeline solves contacts and limits with projected gradient descent,
+# unrolled for reverse mode: MuJoCo's default of 100 iterations made a gradient cost 3.8 s per
+# simulated second at 240 Hz, 32 iterations 1.5 s; fewer (Brax's humanoid uses 8) let a
+# dropped humanoid sink 2-3 cm into the floor and topple (docs/physics.md).
+SOLVER_ITERATIONS = 32
+CONTACT_TIME_CONSTANT = 0.005  # [s] MuJoCo solref[0] at 480 Hz; never below 2 physics steps
+CONTACT_DAMPING_RATIO = 1.0  # MuJoCo solref[1]
 
 # Collision filtering: the body's geoms touch the floor and the thrown box, not each other;
 # the box touches both.
@@ -99,6 +106,12 @@ def _actuators_xml(skeleton: Skeleton) -> list[str]:
     return out
 
 
+def contact_solref(timestep: float) -> tuple[float, float]:
+    """Contact stiffness for a physics step: 5 ms, or two steps if that is longer (a time
+    constant under two steps makes the contact solver unstable)."""
+    return (max(CONTACT_TIME_CONSTANT, 2.0 * timestep), CONTACT_DAMPING_RATIO)
+
+
 def _projectile_xml() -> list[str]:
     h = PROJECTILE_HALF_SIZE
     return [
@@ -112,7 +125,7 @@ def _projectile_xml() -> list[str]:
 
 
 def mjcf_xml(skeleton: Skeleton = SKELETON, timestep: float = PHYSICS_TIMESTEP,
-             projectile: bool = False) -> str:
+             projectile: bool = False, solver_iterations: int = SOLVER_ITERATIONS) -> str:
     """The humanoid's MJCF document (generated; see the module docstring).
 
     With `projectile`, a free 2 kg box body follows the humanoid (its q / qd come after the
@@ -123,13 +136,14 @@ def mjcf_xml(skeleton: Skeleton = SKELETON, timestep: float = PHYSICS_TIMESTEP,
         "     do not edit by hand. DeepMimic's humanoid3d at 0.25 scale, +Z up, facing +x. -->",
         '<mujoco model="insactor_humanoid">',
         '  <compiler angle="radian" inertiafromgeom="true"/>',
-        f'  <option timestep="{timestep:.9g}" gravity="0 0 -9.81"/>',
+        f'  <option timestep="{timestep:.9g}" gravity="0 0 -9.81" '
+        f'iterations="{solver_iterations}"/>',
         "  <custom>",
         '    <numeric name="matrix_inv_iterations" data="0"/>',
         "  </custom>",
         "  <default>",
         f'    <geom contype="{BODY_CONTYPE}" conaffinity="{BODY_CONAFFINITY}" condim="3" '
-        f'friction="1 0.005 0.0001" solref="{_fmt(CONTACT_SOLREF)}"/>',
+        f'friction="1 0.005 0.0001" solref="{_fmt(contact_solref(timestep))}"/>',
         "  </default>",
         "  <worldbody>",
         f'    <geom name="floor" type="plane" size="40 40 0.1" contype="{FLOOR_CONTYPE}" '

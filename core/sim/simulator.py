@@ -26,9 +26,10 @@ class SimConfig:
     """How the character is simulated."""
 
     control_hz: float = 30.0  # PD targets change this often [Hz] (the motion frame rate)
-    substeps: int = 16  # physics steps per control step: 16 -> 480 Hz, the paper's rate
+    substeps: int = 8  # physics steps per control step: 8 -> 240 Hz (paper: 16, 480 Hz)
     pipeline: str = "generalized"  # Brax pipeline; see docs/physics.md for the comparison
     projectile: bool = False  # include the 2 kg thrown box (perturbation runs)
+    solver_iterations: int = 32  # Brax constraint-solver iterations (cost of gradients!)
 
     @property
     def physics_dt(self) -> float:
@@ -50,7 +51,8 @@ def load_system(config: SimConfig = SimConfig()) -> Any:
 
     if config.pipeline not in PIPELINES:
         raise ValueError(f"unknown pipeline {config.pipeline!r}; choose from {PIPELINES}")
-    return mjcf.loads(mjcf_xml(timestep=config.physics_dt, projectile=config.projectile))
+    return mjcf.loads(mjcf_xml(timestep=config.physics_dt, projectile=config.projectile,
+                               solver_iterations=config.solver_iterations))
 
 
 def pipeline_module(config: SimConfig) -> Any:

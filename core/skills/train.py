@@ -6,7 +6,7 @@ Each iteration rolls `batch` windows of reference motion (random clips, mirrored
 random start frames, small initial-state noise) through the closed loop of `tracker.track`,
 with truncated back-propagation, demo replay (reset to the reference when the mean body
 error exceeds 0.2 m) and global-norm gradient clipping. Loss = tracking terms + lambda KL,
-every term logged by name. The run directory holds resumable state (safetensors) and a
+every term logged by name. The run directory holds resumable state (Flax msgpack) and a
 JSON-lines log; `--export` writes the committed checkpoint (see `core.skills.checkpoint`).
 """
 
@@ -26,7 +26,7 @@ import optax
 from flax import serialization
 from tqdm import tqdm
 
-from core.checkpoint import load_json, load_tensors, save_json, save_tensors
+from core.checkpoint import load_json, save_json
 from core.data.library import load_library
 from core.rotations import rotation_6d
 from core.sim.simulator import SimConfig, init, load_system
@@ -40,9 +40,9 @@ from core.skills.tracker import Normalizer, sim_link_state, track
 class TrainConfig:
     """Optimisation settings (paper values where it gives them)."""
 
-    iterations: int = 1500  # optimiser steps
-    batch: int = 8  # rollout windows per step (paper: 300 on an A100)
-    window: int = 32  # control steps per rollout window (1.07 s at 30 Hz)
+    iterations: int = 3000  # optimiser steps
+    batch: int = 4  # rollout windows per step (paper: 300 on an A100; 2 CPU cores here)
+    window: int = 24  # control steps per rollout window (0.8 s at 30 Hz)
     truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
     learning_rate: float = 3e-4  # Adam (paper: 3e-4)
     grad_clip: float = 0.4  # global-norm clipping (public code: 0.4)
@@ -116,8 +116,10 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
             return (state, key), (loss, *terms, info.kl, error, reset)
 
+        # Rematerialise each control step in the backward pass: less memory traffic, and
+        # measured faster on this CPU than storing every substep's residuals.
         _, (loss, pos, rot, vel, ang, kl, error, reset) = jax.lax.scan(
-            step, (state, key), jnp.arange(config.window))
+            jax.checkpoint(step), (state, key), jnp.arange(config.window))
         total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl)
         metrics = Metrics(total, pos.mean(), rot.mean(), vel.mean(), ang.mean(), kl.mean(),
                           error.mean(), reset.mean())
@@ -144,23 +146,27 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def save_run(run_dir: Path, state: TrainState, configs: dict[str, Any]) -> None:
-    """Resumable state: params + optimizer state (safetensors) and progress (JSON)."""
-    tree = {"params": serialization.to_state_dict(state.params),
-            "opt_state": serialization.to_state_dict(state.opt_state),
+    """Resumable state (params, optimizer moments, PRNG key) as Flax msgpack bytes, beside
+    the progress JSON. (The committed checkpoint is safetensors; this file is a run's.)"""
+    tree = {"params": state.params, "opt_state": state.opt_state,
             "key": np.asarray(jax.random.key_data(state.key))}
-    save_tensors(run_dir / "state.safetensors", tree)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run_dir / "state.msgpack.tmp"
+    tmp.write_bytes(serialization.to_bytes(tree))
+    tmp.replace(run_dir / "state.msgpack")
     save_json(run_dir / "progress.json", {"iteration": state.iteration, **configs})
 
 
 def load_run(run_dir: Path, template: TrainState) -> TrainState | None:
-    if not (run_dir / "state.safetensors").exists():
+    path = run_dir / "state.msgpack"
+    if not path.exists():
         return None
-    tree = load_tensors(run_dir / "state.safetensors")
-    params = serialization.from_state_dict(template.params, tree["params"])
-    opt_state = serialization.from_state_dict(template.opt_state, tree["opt_state"])
+    like = {"params": template.params, "opt_state": template.opt_state,
+            "key": np.asarray(jax.random.key_data(template.key))}
+    tree = serialization.from_bytes(like, path.read_bytes())
     iteration = load_json(run_dir / "progress.json")["iteration"]
     key = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
-    return TrainState(params, opt_state, iteration, key)
+    return TrainState(tree["params"], tree["opt_state"], iteration, key)
 
 
 def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_dir: Path,

@@ -1,0 +1,124 @@
+"""The committed tracker checkpoint: params.safetensors + config.json + card.md.
+
+`export_checkpoint(run_dir, out_dir)` turns a training run into that directory (plus the
+training-curve PNG in docs/); `load_tracker(out_dir)` rebuilds model, params, input
+normaliser and simulation settings from the files alone.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from core.checkpoint import load_json, load_tensors, save_json, save_tensors
+from core.sim.simulator import SimConfig
+from core.skills.model import SkillConfig, SkillCVAE
+from core.skills.tracker import Normalizer
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "tracker"
+CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
+
+
+class LoadedTracker(NamedTuple):
+    model: SkillCVAE
+    params: Any
+    norm: Normalizer
+    sim_config: SimConfig
+    skill_config: SkillConfig
+    info: dict[str, Any]  # config.json as written
+
+
+def load_tracker(directory: Path = DEFAULT_DIR) -> LoadedTracker:
+    """The tracker in `directory` (default: the committed checkpoint)."""
+    if not (directory / "params.safetensors").exists():
+        raise FileNotFoundError(f"no tracker checkpoint in {directory}: train one with "
+                                "`make train-tracker`")
+    info = load_json(directory / "config.json")
+    tensors = load_tensors(directory / "params.safetensors")
+    skill = SkillConfig(**{**info["skill"], "hidden": tuple(info["skill"]["hidden"])})
+    norm = Normalizer(**{k: jnp.asarray(v) for k, v in tensors["normalizer"].items()})
+    params = {"params": _to_jax(tensors["params"]["params"])}
+    return LoadedTracker(SkillCVAE(skill), params, norm, SimConfig(**info["sim"]), skill, info)
+
+
+def _to_jax(tree: Any) -> Any:
+    if isinstance(tree, dict):
+        return {k: _to_jax(v) for k, v in tree.items()}
+    return jnp.asarray(tree)
+
+
+def read_log(run_dir: Path) -> list[dict[str, float]]:
+    return [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+
+
+def plot_curve(log: list[dict[str, float]], path: Path) -> None:
+    """Loss and mean body error against iteration, smoothed, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = np.array([r["iteration"] for r in log])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, key, label in zip(axes, ("loss", "body_error_m", "replay_rate"),
+                              ("loss", "mean body error [m]", "demo-replay rate"), strict=True):
+        y = np.array([r[key] for r in log])
+        width = max(1, len(y) // 50)
+        smooth = np.convolve(y, np.ones(width) / width, mode="valid")
+        ax.plot(it, y, alpha=0.25, color="tab:blue")
+        ax.plot(it[width - 1:], smooth, color="tab:blue")
+        ax.set_xlabel("iteration")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
+    """Write params.safetensors, config.json and card.md for the run's latest state."""
+    from flax import serialization
+
+    progress = load_json(run_dir / "progress.json")
+    state = serialization.msgpack_restore((run_dir / "state.msgpack").read_bytes())
+    normalizer = {k: np.asarray(v, np.float32)
+                  for k, v in load_json(run_dir / "normalizer.json").items()}
+    save_tensors(out_dir / "params.safetensors",
+                 {"params": state["params"], "normalizer": normalizer},
+                 metadata={"iteration": str(progress["iteration"])})
+    log = [r for r in read_log(run_dir) if r["iteration"] <= progress["iteration"]]
+    tail = log[-50:]
+    final = {k: float(np.mean([r[k] for r in tail]))
+             for k in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate")}
+    wall = float(sum(r["seconds"] for r in log))
+    info = {**progress, "wall_seconds": wall, "final_metrics_last_50": final}
+    save_json(out_dir / "config.json", info)
+    plot_curve(log, CURVE_PNG)
+    card = [
+        "# Skill tracker checkpoint",
+        "",
+        "Skill CVAE (core/skills/model.py) trained through Brax by core/skills/train.py.",
+        "",
+        f"- Command: `.venv/bin/python -m core.skills.train --iterations "
+        f"{progress['iteration']} --run-dir {run_dir} --export {out_dir}`",
+        f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
+        "2-core development CPU (sum of per-iteration wall times)",
+        f"- Data: motion library hash {progress['library_hash']} (all 40 clips, mirrored "
+        "included; loops extended to "
+        f"{progress['train']['loop_seconds']:g} s)",
+        f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
+        f"per {progress['sim']['control_hz']:g} Hz control step",
+        f"- Network: hidden {progress['skill']['hidden']}, latent {progress['skill']['latent']},"
+        f" KL weight {progress['skill']['kl_weight']}",
+        "- Training metrics, mean of the last 50 iterations: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),
+        "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`).",
+        "",
+        "![training curve](../../docs/images/tracker_training.png)",
+    ]
+    (out_dir / "card.md").write_text("\n".join(card) + "\n")

@@ -1,0 +1,136 @@
+"""Tracking evaluation: every library clip from its first frame, with and without boxes.
+
+Cyclic clips are looped to 10 s, one-shot clips run their own length (every rollout is padded
+to the same number of frames, so one compiled function serves all clips). The skill is the
+encoder's posterior mean (no sampling) at evaluation.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from core.data.library import MotionLibrary
+from core.sim.falls import has_fallen
+from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
+from core.sim.simulator import PARKED_PROJECTILE_Q, control_step, init, load_system, standing_state
+from core.skills.checkpoint import LoadedTracker
+from core.skills.observation import LinkState
+from core.skills.tracker import decode_skill, sim_link_state, track
+
+EVAL_SECONDS = 10.0
+LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn_left1",
+              "walker_turn_right0", "walker_turn_right1")
+
+
+def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None):
+    """jit-compiled rollout(q0 (35,), qd0 (34,), ref LinkState (T+1, 13, ...), key)
+    -> simulated link positions (T, 13, 3)."""
+    sim_config = replace(tracker.sim_config, projectile=perturbation is not None)
+    sys = load_system(sim_config)
+
+    @jax.jit
+    def rollout(q0: jax.Array, qd0: jax.Array, ref: LinkState, key: jax.Array) -> jax.Array:
+        if perturbation is not None:
+            q0 = jnp.concatenate([q0, jnp.array(PARKED_PROJECTILE_Q)])
+            qd0 = jnp.concatenate([qd0, jnp.zeros(6)])
+        state = init(sim_config, sys, q0, qd0)
+
+        def step(carry, t):
+            state, key = carry
+            if perturbation is not None:
+                key, throw_key = jax.random.split(key)
+                state = jax.lax.cond(
+                    is_throw_step(perturbation, t, sim_config.control_hz),
+                    lambda s: launch(sim_config, sys, s, perturbation, throw_key),
+                    lambda s: s, state)
+            target = jax.tree.map(lambda x: x[t + 1], ref)
+            state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
+                             state, target, None)
+            return (state, key), sim_link_state(state).pos
+
+        steps = ref.pos.shape[0] - 1
+        _, pos = jax.lax.scan(step, (state, key), jnp.arange(steps))
+        return pos
+
+    return rollout
+
+
+def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]:
+    """(q, qd, LinkState) of `frames` frames for clip `name`, and its own frame count."""
+    motion = library.motion(name, EVAL_SECONDS if library.is_loop(name) else None)
+    own = motion.num_frames
+    padded = library.motion(name, (frames - 1) / motion.fps)  # one-shots hold the last frame
+    f32 = lambda x: jnp.asarray(x[:frames], jnp.float32)  # noqa: E731
+    links = LinkState(f32(padded.link_pos), f32(padded.link_rot), f32(padded.link_vel),
+                      f32(padded.link_ang_vel))
+    return (f32(padded.q), f32(padded.qd), links), min(own, frames)
+
+
+def evaluate_clips(tracker: LoadedTracker, library: MotionLibrary, names: tuple[str, ...],
+                   perturbation: PerturbationConfig | None = None, seed: int = 0,
+                   progress=None) -> dict[str, dict[str, float]]:
+    """Per clip: mean and max body-position error [m] and whether it fell."""
+    frames = round(EVAL_SECONDS * 30) + 1
+    rollout = make_rollout(tracker, perturbation)
+    out = {}
+    for i, name in enumerate(names):
+        (q, qd, links), own = reference(library, name, frames)
+        pos = np.asarray(rollout(q[0], qd[0], links, jax.random.PRNGKey(seed + i)))[: own - 1]
+        ref_pos = np.asarray(links.pos[1:own])
+        error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
+        finite = bool(np.isfinite(pos).all())
+        fell = (not finite) or bool(np.any(np.asarray(has_fallen(pos, ref_pos))))
+        out[name] = {"mean_error_m": float(np.nanmean(error)) if finite else float("nan"),
+                     "max_error_m": float(np.nanmax(error)) if finite else float("nan"),
+                     "fell": fell, "seconds": (own - 1) / 30.0}
+        if progress is not None:
+            progress(name, out[name])
+    return out
+
+
+def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
+                  seed: int = 0) -> dict[str, float]:
+    """Roll out skills z ~ N(0, I) (a new z every control step) from standing."""
+    sim_config = tracker.sim_config
+    sys = load_system(sim_config)
+    steps = round(seconds * sim_config.control_hz)
+
+    @jax.jit
+    def rollout(key):
+        def step(state, k):
+            z = jax.random.normal(k, (tracker.skill_config.latent,))
+            targets = decode_skill(tracker.model, tracker.params, tracker.norm, state, z)
+            state = control_step(sim_config, sys, state, targets)
+            return state, sim_link_state(state).pos
+
+        _, pos = jax.lax.scan(step, standing_state(sim_config, sys), jax.random.split(key, steps))
+        return pos
+
+    falls, finite = 0, True
+    for r in range(runs):
+        pos = np.asarray(rollout(jax.random.PRNGKey(seed + r)))
+        finite &= bool(np.isfinite(pos).all())
+        falls += int(bool(np.any(np.asarray(has_fallen(pos)))))
+    return {"runs": runs, "seconds": seconds, "fall_rate": falls / runs, "finite": finite}
+
+
+def tracking_speed(tracker: LoadedTracker, library: MotionLibrary) -> dict[str, float]:
+    """Compile time and wall time to track 1 s (30 control steps) of walk, one character."""
+    rollout = make_rollout(tracker, None)
+    (q, qd, links), _ = reference(library, "walk", 31)
+    key = jax.random.PRNGKey(0)
+    start = time.perf_counter()
+    jax.block_until_ready(rollout(q[0], qd[0], links, key))
+    compile_s = time.perf_counter() - start
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        jax.block_until_ready(rollout(q[0], qd[0], links, key))
+        times.append(time.perf_counter() - start)
+    return {"compile_s": compile_s, "seconds_per_sim_second": float(np.median(times))}

@@ -1,0 +1,102 @@
+"""Simulation pieces: pure init/step, Brax link velocities, thrown boxes, fall rule."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from core.character.skeleton import SKELETON
+from core.sim.falls import has_fallen
+from core.sim.perturbation import PerturbationConfig, is_throw_step, launch, throw
+from core.sim.simulator import (
+    SimConfig,
+    control_step,
+    link_frames,
+    link_velocities,
+    load_system,
+    standing_state,
+)
+
+
+def test_config_round_trips_and_rates():
+    config = SimConfig(substeps=8, projectile=True)
+    assert SimConfig.from_json(config.to_json()) == config
+    assert config.physics_dt == pytest.approx(1 / 240)
+    with pytest.raises(ValueError, match="unknown pipeline"):
+        load_system(replace(config, pipeline="nope"))
+
+
+def test_step_is_pure_and_link_velocities_match_positions():
+    config = SimConfig(substeps=4)  # 120 Hz keeps this test quick
+    sys = load_system(config)
+    state = standing_state(config, sys)
+    shoulder = SKELETON.q_slices[SKELETON.index("right_upper_arm")].start - 7
+    targets = jnp.zeros(SKELETON.act_size).at[shoulder].set(-1.2)  # swing the right arm out
+    step = jax.jit(lambda s: control_step(config, sys, s, targets))
+    first = step(state)
+    again = step(state)
+    np.testing.assert_array_equal(np.asarray(first.q), np.asarray(again.q))  # pure
+    # Brax's link velocity is the world-frame velocity of the link origin: compare it with
+    # a finite difference over one physics step.
+    one = replace(config, substeps=1)
+    single = jax.jit(lambda s: control_step(one, sys, s, targets))
+    before = single(first)
+    after = single(before)
+    dt = config.physics_dt
+    moved = np.asarray(link_frames(after)[0]) - np.asarray(link_frames(before)[0])
+    finite_difference = moved / dt
+    vel = 0.5 * (np.asarray(link_velocities(after)[0]) + np.asarray(link_velocities(before)[0]))
+    np.testing.assert_allclose(finite_difference, vel, atol=0.05)
+    assert np.abs(vel).max() > 0.2  # the arm really moves
+
+
+def test_throw_flies_through_the_target():
+    config = PerturbationConfig()
+    target = jnp.array([1.0, -2.0, 0.9])
+    for seed in range(5):
+        box_q, box_qd = throw(config, jax.random.PRNGKey(seed), target)
+        start, velocity = np.asarray(box_q[:3]), np.asarray(box_qd[:3])
+        horizontal = np.linalg.norm(start[:2] - np.asarray(target[:2]))
+        assert horizontal == pytest.approx(2.0, abs=1e-5)
+        assert 0.0 <= start[2] - 0.9 <= 1.0
+        # Ballistic flight reaches the target when the horizontal distance is covered.
+        t = horizontal / np.linalg.norm(velocity[:2])
+        position = start + velocity * t + 0.5 * np.array([0, 0, -9.81]) * t**2
+        np.testing.assert_allclose(position, np.asarray(target), atol=1e-4)
+        assert np.linalg.norm(velocity) == pytest.approx(5.0, rel=0.15)
+
+
+def test_a_thrown_box_hits_and_pushes_the_character():
+    config = SimConfig(substeps=8, projectile=True)
+    sys = load_system(config)
+    state = standing_state(config, sys)
+    state = launch(config, sys, state, PerturbationConfig(max_height_m=0.0),
+                   jax.random.PRNGKey(3))
+    targets = jnp.zeros(SKELETON.act_size)
+    run = jax.jit(lambda s: jax.lax.scan(
+        lambda x, _: (control_step(config, sys, x, targets), x.qd[0:3]), s, None, length=20))
+    _, root_vel = run(state)
+    assert np.abs(np.asarray(root_vel)[:, :2]).max() > 0.1  # the pelvis got pushed
+
+
+def test_throws_happen_once_a_second():
+    config = PerturbationConfig()
+    steps = jnp.arange(91)
+    throws = np.flatnonzero(np.asarray(jax.vmap(lambda s: is_throw_step(config, s, 30.0))(steps)))
+    assert throws.tolist() == [30, 60, 90]
+
+
+def test_fall_rule():
+    standing = np.zeros((13, 3))
+    standing[SKELETON.index("head"), 2] = 1.45
+    lying = standing.copy()
+    lying[SKELETON.index("head"), 2] = 0.2
+    assert not has_fallen(standing) and has_fallen(lying)
+    crawling_reference = lying.copy()
+    crawling_reference[SKELETON.index("head"), 2] = 0.45
+    assert not has_fallen(lying, crawling_reference)  # low on purpose
+    assert has_fallen(lying, standing)

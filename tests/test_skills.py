@@ -1,0 +1,128 @@
+"""The skill CVAE and its training through physics."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from core.data.library import MotionLibrary
+from core.rotations import quat_mul, quat_rotate, yaw_quat
+from core.sim.simulator import SimConfig, load_system
+from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
+from core.skills.observation import STATE_SIZE, LinkState, observe
+from core.skills.references import build_bank, normalizer_from_bank, window_starts
+from core.skills.train import (
+    TrainConfig,
+    init_params,
+    make_optimizer,
+    make_rollout_loss,
+    train,
+)
+
+TINY_SKILL = SkillConfig(hidden=(32, 32), latent=8)
+FAST_SIM = SimConfig(substeps=4)
+
+
+def test_kl_matches_the_closed_form_and_a_monte_carlo_estimate():
+    mean = jnp.array([0.3, -1.2, 0.0])
+    log_var = jnp.array([0.2, -0.5, 0.0])
+    var = jnp.exp(log_var)
+    expected = 0.5 * jnp.sum(var + mean**2 - 1 - log_var)
+    assert float(kl_to_standard_normal(mean, log_var)) == pytest.approx(float(expected))
+    z = reparameterize(jax.random.PRNGKey(0), jnp.broadcast_to(mean, (200_000, 3)),
+                       jnp.broadcast_to(log_var, (200_000, 3)))
+    np.testing.assert_allclose(np.asarray(z.mean(0)), np.asarray(mean), atol=0.01)
+    np.testing.assert_allclose(np.asarray(z.var(0)), np.asarray(var), rtol=0.02)
+    # KL = E_q[log q - log p], estimated from the samples.
+    log_q = -0.5 * jnp.sum((z - mean) ** 2 / var + log_var, axis=-1)
+    log_p = -0.5 * jnp.sum(z**2, axis=-1)
+    assert float(jnp.mean(log_q - log_p)) == pytest.approx(float(expected), abs=0.02)
+    assert float(kl_to_standard_normal(jnp.zeros(5), jnp.zeros(5))) == 0.0
+
+
+def test_observation_is_invariant_to_the_heading_frame(library: MotionLibrary):
+    walk = library.motion("walk")
+    state = LinkState(*(jnp.asarray(x[5], jnp.float32) for x in (
+        walk.link_pos, walk.link_rot, walk.link_vel, walk.link_ang_vel)))
+    target = LinkState(*(jnp.asarray(x[6], jnp.float32) for x in (
+        walk.link_pos, walk.link_rot, walk.link_vel, walk.link_ang_vel)))
+    # Move and turn the whole world: the observation must not change.
+    spin = jnp.asarray(yaw_quat(np.array(1.1)), jnp.float32)
+    shift = jnp.array([3.0, -2.0, 0.0])
+
+    def moved(s: LinkState) -> LinkState:
+        r = jnp.broadcast_to(spin, s.rot.shape)
+        return LinkState(quat_rotate(r, s.pos) + shift, quat_mul(r, s.rot),
+                         quat_rotate(r, s.vel), quat_rotate(r, s.ang))
+
+    a = observe(state, target)
+    b = observe(moved(state), moved(target))
+    assert a[0].shape == (STATE_SIZE,)
+    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def rollout_setup(library: MotionLibrary):
+    config = replace(TrainConfig(), window=10, truncate_every=10, batch=1)
+    bank = build_bank(library, loop_seconds=3.0, names=("walk", "walk_mirror"))
+    norm = normalizer_from_bank(bank)
+    sys = load_system(FAST_SIM)
+    loss_fn = make_rollout_loss(config, TINY_SKILL, FAST_SIM, sys, SkillCVAE(TINY_SKILL),
+                                bank, norm)
+    start = int(window_starts(bank, config.window + 1)[3])
+    return loss_fn, start
+
+
+def test_gradients_through_ten_control_steps_are_finite(rollout_setup):
+    loss_fn, start = rollout_setup
+    params = init_params(TINY_SKILL, seed=0)
+    (loss, metrics), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+        params, jax.random.PRNGKey(1), jnp.asarray(start))
+    leaves = jax.tree.leaves(grads)
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+    # The physics carries gradient to the decoder: not all zero.
+    assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0
+    assert 0.0 <= float(metrics.replay_rate) <= 1.0
+
+
+def test_optimising_on_a_fixed_window_lowers_the_loss(rollout_setup):
+    loss_fn, start = rollout_setup
+    params = init_params(TINY_SKILL, seed=0)
+    optimizer = make_optimizer(replace(TrainConfig(), learning_rate=3e-3))
+    opt_state = optimizer.init(params)
+    key = jax.random.PRNGKey(7)  # the same window, noise and skill samples every step
+
+    @jax.jit
+    def update(params, opt_state):
+        (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, key,
+                                                                     jnp.asarray(start))
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    losses = []
+    for _ in range(8):
+        params, opt_state, loss = update(params, opt_state)
+        losses.append(float(loss))
+    assert losses[-1] < 0.9 * losses[0]
+
+
+def test_training_logs_every_term_and_resumes(tmp_path):
+    config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
+                     checkpoint_every=1)
+    train(config, TINY_SKILL, FAST_SIM, tmp_path, progress=False)
+    resumed = train(replace(config, iterations=3), TINY_SKILL, FAST_SIM, tmp_path,
+                    progress=False)
+    assert resumed.iteration == 3
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in log] == [1, 2, 3]
+    for name in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate",
+                 "grad_norm"):
+        assert all(np.isfinite(r[name]) for r in log), name
