@@ -72,26 +72,24 @@ def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]
     return (f32(padded.q), f32(padded.qd), links), min(own, frames)
 
 
-def evaluate_clips(tracker: LoadedTracker, library: MotionLibrary, names: tuple[str, ...],
-                   perturbation: PerturbationConfig | None = None, seed: int = 0,
-                   progress=None) -> dict[str, dict[str, float]]:
-    """Per clip: mean and max body-position error [m] and whether it fell."""
-    frames = round(EVAL_SECONDS * 30) + 1
-    rollout = make_rollout(tracker, perturbation)
-    out = {}
-    for i, name in enumerate(names):
-        (q, qd, links), own = reference(library, name, frames)
-        pos = np.asarray(rollout(q[0], qd[0], links, jax.random.PRNGKey(seed + i)))[: own - 1]
+class ClipEvaluator:
+    """Tracks library clips with one compiled rollout (with or without thrown boxes)."""
+
+    def __init__(self, tracker: LoadedTracker, perturbation: PerturbationConfig | None = None):
+        self.frames = round(EVAL_SECONDS * 30) + 1
+        self.rollout = make_rollout(tracker, perturbation)
+
+    def run(self, library: MotionLibrary, name: str, seed: int = 0) -> dict[str, float]:
+        """Mean and max body-position error [m] over the clip, and whether it fell."""
+        (q, qd, links), own = reference(library, name, self.frames)
+        pos = np.asarray(self.rollout(q[0], qd[0], links, jax.random.PRNGKey(seed)))[: own - 1]
         ref_pos = np.asarray(links.pos[1:own])
         error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
         finite = bool(np.isfinite(pos).all())
         fell = (not finite) or bool(np.any(np.asarray(has_fallen(pos, ref_pos))))
-        out[name] = {"mean_error_m": float(np.nanmean(error)) if finite else float("nan"),
-                     "max_error_m": float(np.nanmax(error)) if finite else float("nan"),
-                     "fell": fell, "seconds": (own - 1) / 30.0}
-        if progress is not None:
-            progress(name, out[name])
-    return out
+        return {"mean_error_m": float(np.mean(error)) if finite else float("nan"),
+                "max_error_m": float(np.max(error)) if finite else float("nan"),
+                "fell": fell, "seconds": (own - 1) / 30.0}
 
 
 def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
@@ -123,7 +121,7 @@ def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
 def tracking_speed(tracker: LoadedTracker, library: MotionLibrary) -> dict[str, float]:
     """Compile time and wall time to track 1 s (30 control steps) of walk, one character."""
     rollout = make_rollout(tracker, None)
-    (q, qd, links), _ = reference(library, "walk", 31)
+    (q, qd, links), _ = reference(library, "walk", 31)  # 30 control steps
     key = jax.random.PRNGKey(0)
     start = time.perf_counter()
     jax.block_until_ready(rollout(q[0], qd[0], links, key))

@@ -1,0 +1,75 @@
+"""Tracker evaluation on the committed checkpoint: `python -m bench.tracker [--json]`.
+
+Every library clip from its first frame (cyclic clips looped to 10 s), without and with the
+paper's perturbation (a 2 kg box every second) on the locomotion clips; 5 s of random skills
+from standing; tracking cost. Prints a table; with --json the last line is one JSON object.
+Results are recorded in docs/tracker.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from core.data.library import load_library
+from core.sim.perturbation import PerturbationConfig
+from core.skills.checkpoint import load_tracker
+from core.skills.evaluate import LOCOMOTION, ClipEvaluator, random_skills, tracking_speed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--perturbed-runs", type=int, default=10,
+                        help="perturbed runs per locomotion clip")
+    parser.add_argument("--quick", action="store_true",
+                        help="base clips only, 2 perturbed runs (stated in the output)")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    tracker = load_tracker()
+    library = load_library()
+    names = library.base_names if args.quick else library.names
+    runs = 2 if args.quick else args.perturbed_runs
+
+    def show(name, r):
+        print(f"{name:28s} mean {r['mean_error_m']:.3f} m  max {r['max_error_m']:.3f} m  "
+              f"fell {r['fell']}", flush=True)
+
+    plain = ClipEvaluator(tracker)
+    per_clip = {}
+    for name in names:
+        per_clip[name] = plain.run(library, name)
+        show(name, per_clip[name])
+    perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
+    perturbed, perturbed_falls = {}, 0
+    for clip in LOCOMOTION:
+        falls = sum(int(perturbed_eval.run(library, clip, seed=1000 + k)["fell"])
+                    for k in range(runs))
+        perturbed[clip] = {"runs": runs, "falls": falls}
+        perturbed_falls += falls
+        print(f"perturbed {clip:18s} falls {falls}/{runs}", flush=True)
+    loco = [per_clip[n] for n in names if n.removesuffix("_mirror") in LOCOMOTION]
+    result = {
+        "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
+        "locomotion_mean_error_m": float(np.mean([r["mean_error_m"] for r in loco])),
+        "locomotion_falls": int(sum(r["fell"] for r in loco)),
+        "perturbed_locomotion_falls": perturbed_falls,
+        "perturbed_runs": runs * len(LOCOMOTION),
+        "perturbed": perturbed,
+        "random_skills": random_skills(tracker),
+        **tracking_speed(tracker, library),
+        "per_clip": per_clip,
+        "iterations": tracker.info.get("iteration"),
+        "quick": args.quick,
+        "bench_seconds": time.perf_counter() - start,
+    }
+    print({k: v for k, v in result.items() if k != "per_clip"})
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
