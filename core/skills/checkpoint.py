@@ -95,7 +95,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
     tail = log[-50:]
     final = {k: float(np.mean([r[k] for r in tail]))
              for k in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate")}
-    wall = float(sum(r["seconds"] for r in log))
+    # A run continued from an exported checkpoint carries the wall time spent before it.
+    wall = float(sum(r["seconds"] for r in log)) + progress.get("earlier_wall_seconds", 0.0)
     info = {**progress, "wall_seconds": wall, "final_metrics_last_50": final}
     save_json(out_dir / "config.json", info)
     plot_curve(log, CURVE_PNG)

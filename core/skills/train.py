@@ -170,8 +170,9 @@ def load_run(run_dir: Path, template: TrainState) -> TrainState | None:
 
 
 def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_dir: Path,
-          progress: bool = True) -> TrainState:
-    """Run (or resume) training in `run_dir`; returns the final state."""
+          progress: bool = True, init_from: Path | None = None) -> TrainState:
+    """Run (or resume) training in `run_dir`; returns the final state. A new run starts from
+    the exported checkpoint `init_from` when given (fresh optimizer moments)."""
     library = load_library()
     bank = build_bank(library, config.loop_seconds)
     norm = normalizer_from_bank(bank)
@@ -195,10 +196,21 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         return optax.apply_updates(params, updates), opt_state, metrics, optax.global_norm(grads)
 
     params = init_params(skill, config.seed)
-    state = TrainState(params, optimizer.init(params), 0, jax.random.PRNGKey(config.seed + 1))
+    first_iteration, earlier_wall = 0, 0.0
+    if init_from is not None:
+        from core.skills.checkpoint import load_tracker
+
+        loaded = load_tracker(init_from)
+        params, first_iteration = loaded.params, int(loaded.info["iteration"])
+        earlier_wall = float(loaded.info["wall_seconds"])
+    state = TrainState(params, optimizer.init(params), first_iteration,
+                       jax.random.PRNGKey(config.seed + 1 + first_iteration))
     state = load_run(run_dir, state) or state
     configs = {"train": asdict(config), "skill": asdict(skill), "sim": asdict(sim_config),
                "library_hash": library.content_hash()}
+    if (run_dir / "progress.json").exists():  # keep what a resumed run was continued from
+        earlier_wall = load_json(run_dir / "progress.json").get("earlier_wall_seconds", 0.0)
+    configs["earlier_wall_seconds"] = earlier_wall
     save_json(run_dir / "normalizer.json", {k: np.asarray(v).tolist()
                                             for k, v in norm._asdict().items()})
     log_path = run_dir / "log.jsonl"
@@ -233,6 +245,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=int, default=TrainConfig.window)
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
+    parser.add_argument("--init-from", type=Path, default=None,
+                        help="start a new run from this exported checkpoint (e.g. to continue "
+                             "the committed one)")
     parser.add_argument("--export", type=Path, default=None,
                         help="after training, write the checkpoint directory here")
     args = parser.parse_args(argv)
@@ -247,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
         skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
         sim_config = SimConfig(**data["sim"])
     start = time.perf_counter()
-    state = train(config, skill, sim_config, args.run_dir)
+    state = train(config, skill, sim_config, args.run_dir, init_from=args.init_from)
     print(f"trained to iteration {state.iteration} in {time.perf_counter() - start:.0f} s")
     if args.export is not None:
         from core.skills.checkpoint import export_checkpoint

@@ -1,0 +1,231 @@
+"""The trained planner: text (+ history, + waypoint) -> kinematic plan q (T, 35) at 30 fps.
+
+    planner = Planner.load()                        # checkpoints/planner, files alone
+    plan = planner.plan("a person walks forward", 150, jax.random.PRNGKey(0))
+    plan.q                                          # (150, 35) in the canonical frame
+    plan.in_world()                                 # placed where the history was (if any)
+
+Sampling is DDIM (eta 0, InsActor's sampler) with classifier-free guidance, over the whole
+padded sequence of `max_frames` so that every length shares one compilation: one jit per
+(DDIM steps, batch size); lengths, guidance scale, history and waypoint are traced inputs.
+Conditioning by inpainting (`core.planner.sampling.Inpainting`, Diffuser-style):
+- history: the first k frames of q, every feature, canonicalised by their first frame; the
+  plan comes back in that canonical frame and `Plan.frame` maps it back;
+- waypoint (x, y) [m] in the canonical frame: the root x, y (features 0:2) of the last 25%
+  of the frames is the target and, without a history, that of the first 25% the start (0, 0),
+  as in the paper (REFERENCE.md); only the root is inpainted, the body follows.
+Known entries are restored exactly at the end, in raw feature units, so the waypoint frames'
+root x, y equal the target and the history frames equal the history.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from core.checkpoint import load_json, load_tensors
+from core.planner.features import (
+    FEATURE_SIZE,
+    FEATURES_VERSION,
+    ROOT_XY,
+    CanonicalFrame,
+    FeatureStats,
+    align_hinges,
+    canonicalize,
+    features_from_q,
+    q_from_features,
+)
+from core.planner.model import Denoiser, DenoiserConfig
+from core.planner.sampling import Inpainting, classifier_free_guidance, ddim_sample
+from core.planner.schedule import Schedule, ScheduleConfig
+from core.text.encoder import TextEncoder
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "planner"
+# Fraction of the frames pinned to the start / the target by waypoint inpainting (paper).
+WAYPOINT_FRACTION = 0.25
+
+
+def encode_texts(encoder: TextEncoder, texts: Sequence[str],
+                 length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frozen MiniLM token features (B, length, 384) float32 and mask (B, length) bool.
+
+    Texts longer than `length` tokens are encoded whole (so every token sees the full
+    sentence) and then cut to `length`, losing their tail: the planner was trained on
+    captions of at most `length` tokens. Longer texts are padded to a multiple of 64 tokens
+    first, so the encoder compiles few shapes.
+    """
+    longest = encoder.tokenizer(texts).input_ids.shape[1]
+    padded = length if longest <= length else min(256, 64 * math.ceil(longest / 64))
+    features, mask = encoder.encode_tokens(texts, length=padded)
+    return (np.asarray(features[:, :length], np.float32), np.asarray(mask[:, :length], bool))
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A sampled plan. q (T, 35) or (B, T, 35) [m, rad] in the canonical frame."""
+
+    q: np.ndarray
+    features: np.ndarray  # (..., T, F) raw (denormalised) planner features of q
+    frame: CanonicalFrame  # canonical -> the frame the history was given in (identity: none)
+    history: np.ndarray | None  # (..., k, 35) the history as given, or None
+
+    def in_world(self) -> np.ndarray:
+        """q in the history's frame, its first k frames exactly the given history."""
+        world = np.asarray(self.frame.to_world(self.q))
+        if self.history is not None:
+            world[..., : self.history.shape[-2], :] = self.history
+        return world
+
+
+def place_in_world(q: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray) -> np.ndarray:
+    """A canonical plan q (..., T, 35) started from the world root pose root_pos (..., 3) [m]
+    (z ignored: heights are absolute), root_quat (..., 4) wxyz (only its heading is used)."""
+    return np.asarray(CanonicalFrame.from_root(np.asarray(root_pos), np.asarray(root_quat))
+                      .to_world(np.asarray(q)))
+
+
+class Planner:
+    """A denoiser with its schedule, feature statistics and text encoder, ready to sample."""
+
+    def __init__(self, config: DenoiserConfig, schedule_config: ScheduleConfig, params: Any,
+                 stats: FeatureStats, encoder: TextEncoder | None = None,
+                 info: dict[str, Any] | None = None) -> None:
+        self.config = config
+        self.schedule = Schedule.from_config(schedule_config)
+        self.params = params
+        self.stats = stats
+        self.encoder = encoder or TextEncoder()
+        self.info = info or {}
+        self.model = Denoiser(config)
+
+    @classmethod
+    def load(cls, directory: Path = DEFAULT_DIR, encoder: TextEncoder | None = None) -> Planner:
+        """Rebuild from `directory`/config.json and params.safetensors alone."""
+        if not (directory / "params.safetensors").exists():
+            raise FileNotFoundError(f"no planner checkpoint in {directory}: train one with "
+                                    "`.venv/bin/python -m core.planner.train --export "
+                                    "checkpoints/planner`")
+        info = load_json(directory / "config.json")
+        if info["features"]["version"] != FEATURES_VERSION:
+            raise ValueError(f"{directory}: features version {info['features']['version']}, "
+                             f"this code reads {FEATURES_VERSION}")
+        tensors = load_tensors(directory / "params.safetensors")
+        params = jax.tree_util.tree_map(jnp.asarray, {"params": tensors["params"]})
+        return cls(DenoiserConfig(**info["model"]), ScheduleConfig(**info["schedule"]), params,
+                   FeatureStats.from_tensors(tensors["feature_stats"]), encoder, info)
+
+    def warm_up(self, ddim_steps: int = 50, batch: int = 1) -> float:
+        """Compile `plan` for this step count and batch size; returns the seconds it took."""
+        start = time.perf_counter()
+        self.plan(["a person stands still"] * batch, self.config.max_frames,
+                  jax.random.PRNGKey(0), ddim_steps=ddim_steps)
+        return time.perf_counter() - start
+
+    def plan(self, texts: str | Sequence[str], num_frames: int, key: jax.Array, *,
+             ddim_steps: int = 50, guidance: float = 2.5, history: np.ndarray | None = None,
+             waypoint: np.ndarray | Sequence[float] | None = None) -> Plan:
+        """Sample plans of `num_frames` frames (1..max_frames) for one text or a list (B).
+
+        history: (k, 35) or (B, k, 35) q in any frame, 1 <= k < num_frames; waypoint: (2,) or
+        (B, 2) [m] in the canonical frame (that of the history's first frame, if any).
+        Returns a Plan with q (num_frames, 35), or (B, num_frames, 35) for a list of texts.
+        """
+        single = isinstance(texts, str)
+        texts = [texts] if single else list(texts)
+        batch, frames = len(texts), self.config.max_frames
+        if not texts:
+            raise ValueError("need at least one text")
+        if not 1 <= num_frames <= frames:
+            raise ValueError(f"num_frames must be in [1, {frames}], got {num_frames}")
+        tokens, token_mask = encode_texts(self.encoder, texts, self.config.text_tokens)
+        known, raw, frame, hist = inpainting_targets(batch, frames, num_frames, history,
+                                                     waypoint)
+        frame_mask = np.broadcast_to(np.arange(frames) < num_frames, (batch, frames))
+        q, features = _sample(self.model, self.schedule, self.params, self.stats.mean,
+                              self.stats.std, jnp.asarray(tokens), jnp.asarray(token_mask),
+                              jnp.asarray(frame_mask), jnp.asarray(known), jnp.asarray(raw),
+                              key, jnp.float32(guidance), num_steps=ddim_steps)
+        q = np.asarray(q)[:, :num_frames]
+        features = np.asarray(features)[:, :num_frames]
+        if hist is not None:
+            k = hist.shape[1]
+            canonical = np.asarray(frame.to_canonical(hist), np.float32)
+            # The plan's angles continue the history's branch (no 2 pi jump after frame k).
+            rest = align_hinges(q[:, k - 1:], canonical[:, k - 1])
+            q = np.concatenate([canonical, rest[:, 1:]], axis=1)
+        if single:
+            q, features = q[0], features[0]
+            if hist is not None:  # the identity frame has no batch axis
+                frame = jax.tree_util.tree_map(lambda a: a[0], frame)
+                hist = hist[0]
+        return Plan(q, features, frame, hist)
+
+
+def inpainting_targets(batch: int, frames: int, num_frames: int, history: np.ndarray | None,
+                       waypoint: np.ndarray | Sequence[float] | None):
+    """What `Planner.plan` inpaints: known (B, T, F) bool, their raw feature values (B, T, F),
+    the canonical frame (batched when there is a history, else the identity) and the history
+    (B, k, 35) float64 as given (or None). See the module docstring."""
+    known = np.zeros((batch, frames, FEATURE_SIZE), bool)
+    raw = np.zeros((batch, frames, FEATURE_SIZE), np.float32)
+    frame, hist = CanonicalFrame.identity(), None
+    if history is not None:
+        hist = np.broadcast_to(np.asarray(history, np.float64), (batch, *np.shape(history)[-2:]))
+        k = hist.shape[1]
+        if not 1 <= k < num_frames:
+            raise ValueError(f"history length must be in [1, {num_frames}), got {k}")
+        if not np.all(np.isfinite(hist)):
+            raise ValueError("history has non-finite values")
+        canonical, frame = canonicalize(hist)
+        known[:, :k] = True
+        raw[:, :k] = features_from_q(canonical)
+    if waypoint is not None:
+        target = np.broadcast_to(np.asarray(waypoint, np.float32), (batch, 2))
+        if not np.all(np.isfinite(target)):
+            raise ValueError(f"waypoint must be finite, got {waypoint}")
+        n = max(1, math.ceil(WAYPOINT_FRACTION * num_frames))
+        if history is None:  # the start; with a history, the history is the start
+            known[:, :n, ROOT_XY] = True
+            raw[:, :n, ROOT_XY] = 0.0
+        known[:, num_frames - n:num_frames, ROOT_XY] = True
+        raw[:, num_frames - n:num_frames, ROOT_XY] = target[:, None]
+    return known, raw, frame, hist
+
+
+@partial(jax.jit, static_argnames=("model", "num_steps"))
+def _sample(model: Denoiser, schedule: Schedule, params: Any, mean: jax.Array, std: jax.Array,
+            tokens: jax.Array, token_mask: jax.Array, frame_mask: jax.Array, known: jax.Array,
+            raw: jax.Array, key: jax.Array, guidance: jax.Array,
+            num_steps: int) -> tuple[jax.Array, jax.Array]:
+    """Guided DDIM sampling; returns q (B, T, 35) and raw features (B, T, F), padded to T.
+
+    The text layers run once: the conditional and the null contexts are computed up front
+    and the guided batch of 2B selects between them by `drop_cond`.
+    """
+    batch = tokens.shape[0]
+    no_drop, drop = jnp.zeros((batch,), bool), jnp.ones((batch,), bool)
+    text = model.apply(params, tokens, token_mask, no_drop, method=Denoiser.encode_text)
+    null = model.apply(params, tokens, token_mask, drop, method=Denoiser.encode_text)
+
+    def x0_fn(x_t: jax.Array, t: jax.Array, cond: Any, drop_cond: jax.Array) -> jax.Array:
+        text, null, mask = cond
+        context = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(drop_cond.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            text, null)
+        return model.apply(params, x_t, t, context, mask, method=Denoiser.denoise)
+
+    inpaint = Inpainting(known, (raw - mean) / std)
+    guided = classifier_free_guidance(x0_fn, guidance)
+    x = ddim_sample(schedule, guided, key, known.shape, (text, null, frame_mask),
+                    num_steps=num_steps, frame_mask=frame_mask, inpaint=inpaint)
+    features = jnp.where(known, raw, x * std + mean)
+    return q_from_features(features), features
