@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
-.PHONY: demo test data lint bench-character docs-images train-tracker clean-venv
+.PHONY: demo test data lint bench-character docs-images train-tracker train-planner clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,9 @@ bench-character: $(INSTALLED)
 
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --export checkpoints/tracker
+
+train-planner: $(INSTALLED)
+	$(PY) -m core.planner.train --iterations 6000 --run-dir runs/planner --export checkpoints/planner
 
 docs-images: $(INSTALLED)
 	$(PY) -m core.viz.render_character docs/images/humanoid.png
