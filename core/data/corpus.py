@@ -48,6 +48,7 @@ import numpy as np
 from core.data import captions
 from core.data.library import MIRROR_SUFFIX, MotionLibrary, default_cache_dir, load_library
 from core.data.motion import Motion
+from core.data.npz_cache import read_npz, write_npz
 from core.data.retarget import FPS, cycle_shift
 from core.rotations import (
     heading_angle,
@@ -220,21 +221,14 @@ class Corpus:
         meta = {"version": CORPUS_VERSION, "hash": self.content_hash(),
                 "config": asdict(self.config), "library_hash": self.library_hash,
                 "pairs": [p.record() for p in self.pairs]}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, meta=np.array(json.dumps(meta)),
-                 q=np.concatenate([p.q for p in self.pairs]).astype(np.float32),
-                 offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
-        tmp.replace(path)
+        write_npz(path, meta, {
+            "q": np.concatenate([p.q for p in self.pairs]).astype(np.float32),
+            "offsets": np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)})
 
     @classmethod
     def load(cls, path: Path) -> Corpus:
-        with np.load(path) as data:
-            meta = json.loads(str(data["meta"]))
-            if meta["version"] != CORPUS_VERSION:
-                raise ValueError(f"{path}: corpus version {meta['version']}, "
-                                 f"expected {CORPUS_VERSION}")
-            q, offsets = data["q"], data["offsets"]
+        meta, data = read_npz(path, CORPUS_VERSION, "corpus")
+        q, offsets = data["q"], data["offsets"]
         pairs = tuple(
             CorpusPair(q=q[offsets[i]:offsets[i + 1]],
                        **{k: tuple(v) if isinstance(v, list) else v for k, v in rec.items()})

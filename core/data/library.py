@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import os
 import sys
 import time
@@ -21,6 +20,7 @@ import numpy as np
 
 from core.data.deepmimic import CLIP_FILES, Keyframes, pybullet_motion_dir, read_clip
 from core.data.motion import Motion
+from core.data.npz_cache import read_npz, write_npz
 from core.data.retarget import FPS, keyframes_to_q
 
 LIBRARY_VERSION = 1
@@ -82,23 +82,16 @@ class MotionLibrary:
         meta = {"version": LIBRARY_VERSION, "hash": self.content_hash(),
                 "clips": {n: {"loop": kf.loop, "ground_offset": self.ground_offsets[n]}
                           for n, kf in self.keyframes.items()}}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, meta=np.array(json.dumps(meta)), **arrays)
-        tmp.replace(path)
+        write_npz(path, meta, arrays)
 
     @classmethod
     def load(cls, path: Path) -> MotionLibrary:
-        with np.load(path) as data:
-            meta = json.loads(str(data["meta"]))
-            if meta["version"] != LIBRARY_VERSION:
-                raise ValueError(f"{path}: library version {meta['version']}, "
-                                 f"expected {LIBRARY_VERSION}")
-            keyframes = {
-                name: Keyframes(name=name, loop=info["loop"],
-                                **{f: data[f"{name}/{f}"] for f in _KEYFRAME_ARRAYS})
-                for name, info in meta["clips"].items()
-            }
+        meta, data = read_npz(path, LIBRARY_VERSION, "library")
+        keyframes = {
+            name: Keyframes(name=name, loop=info["loop"],
+                            **{f: data[f"{name}/{f}"] for f in _KEYFRAME_ARRAYS})
+            for name, info in meta["clips"].items()
+        }
         offsets = {n: info["ground_offset"] for n, info in meta["clips"].items()}
         library = cls(keyframes, offsets)
         if library.content_hash() != meta["hash"]:
