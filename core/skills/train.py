@@ -5,9 +5,10 @@
 Each iteration rolls `batch` windows of reference motion (random clips, mirrored included,
 random start frames, small initial-state noise) through the closed loop of `tracker.track`,
 with truncated back-propagation, demo replay (reset to the reference when the mean body
-error exceeds 0.2 m) and global-norm gradient clipping. Loss = tracking terms + lambda KL,
-every term logged by name. The run directory holds resumable state (Flax msgpack) and a
-JSON-lines log; `--export` writes the committed checkpoint (see `core.skills.checkpoint`).
+error exceeds 0.2 m) and global-norm clipping of each window's gradient. Loss = tracking
+terms + lambda KL, every term logged by name. The run directory holds resumable state
+(Flax msgpack) and a JSON-lines log; `--export` writes the committed checkpoint (see
+`core.skills.checkpoint`).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ class TrainConfig:
     window: int = 24  # control steps per rollout window (0.8 s at 30 Hz)
     truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
     learning_rate: float = 3e-4  # Adam (paper: 3e-4)
-    grad_clip: float = 0.4  # global-norm clipping (public code: 0.4)
+    grad_clip: float = 0.4  # global-norm clipping per window (public code: 0.4, per batch)
     replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
     init_angle_noise: float = 0.02  # [rad] std of the initial joint-angle noise
     init_rate_noise: float = 0.1  # [rad/s] std of the initial joint-rate noise
@@ -141,8 +142,8 @@ def init_params(skill: SkillConfig, seed: int) -> Any:
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.grad_clip),
-                       optax.adam(config.learning_rate))
+    """Adam; the gradient clipping happens per rollout window, before averaging (`train`)."""
+    return optax.adam(config.learning_rate)
 
 
 def save_run(run_dir: Path, state: TrainState, configs: dict[str, Any]) -> None:
@@ -182,18 +183,28 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     optimizer = make_optimizer(config)
     loss_fn = make_rollout_loss(config, skill, sim_config, sys, model, bank, norm)
 
-    def batch_loss(params, key):
-        pick_key, roll_key = jax.random.split(key)
-        start = jax.random.choice(pick_key, starts, (config.batch,))
-        losses, metrics = jax.vmap(loss_fn, in_axes=(None, 0, 0))(
-            params, jax.random.split(roll_key, config.batch), start)
-        return losses.mean(), jax.tree.map(jnp.mean, metrics)
+    window_grad = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def clipped_window_grad(params, key, start):
+        """One window's gradient, clipped to `grad_clip` on its own. Gradients through
+        contact-rich physics occasionally explode (norms of 1e12 seen): clipping the batch
+        as a whole would let one such window set the direction of the whole update."""
+        (_, metrics), grads = window_grad(params, key, start)
+        norm = optax.global_norm(grads)
+        scale = jnp.where(jnp.isfinite(norm), jnp.minimum(1.0, config.grad_clip / (norm + 1e-12)),
+                          0.0)
+        return jax.tree.map(lambda g: jnp.where(scale > 0, g * scale, 0.0), grads), metrics, norm
 
     @jax.jit
     def update(params, opt_state, key):
-        (_, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(params, key)
+        pick_key, roll_key = jax.random.split(key)
+        start = jax.random.choice(pick_key, starts, (config.batch,))
+        grads, metrics, norms = jax.vmap(clipped_window_grad, in_axes=(None, 0, 0))(
+            params, jax.random.split(roll_key, config.batch), start)
+        grads = jax.tree.map(lambda g: g.mean(axis=0), grads)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics, optax.global_norm(grads)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        return optax.apply_updates(params, updates), opt_state, metrics, jnp.median(norms)
 
     params = init_params(skill, config.seed)
     first_iteration, earlier_wall = 0, 0.0
