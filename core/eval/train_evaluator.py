@@ -32,7 +32,7 @@ from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.data.library import default_cache_dir
 from core.eval.evaluator import ContrastiveModel, Evaluator, EvaluatorConfig, info_nce, init_params
 from core.eval.metrics import r_precision
-from core.planner.features import FEATURES_VERSION, FeatureStats
+from core.planner.features import FEATURES_VERSION
 from core.planner.model import count_params
 from core.planner.train import (
     TEXT_ENCODER_ID,
@@ -41,8 +41,8 @@ from core.planner.train import (
     load_run,
     prepare_data,
     read_log,
+    run_feature_stats,
     save_run,
-    sequence_features,
 )
 from core.text.encoder import TextEncoder
 
@@ -126,13 +126,7 @@ def train(config: EvalTrainConfig, model_config: EvaluatorConfig, run_dir: Path,
     """Run (or resume) training on `pairs` (q (T, 35), caption) in `run_dir`; returns the
     final state. `val_pairs` (up to `config.val_pairs` used) give the logged held-out loss."""
     encoder = encoder or TextEncoder()
-    stats_path = run_dir / "feature_stats.safetensors"
-    if stats_path.exists():  # resuming: the run's statistics, not recomputed ones
-        stats = FeatureStats.from_tensors(load_tensors(stats_path))
-    else:
-        stats = FeatureStats.from_sequences([sequence_features(q) for q, _ in pairs],
-                                            config.std_floor)
-        save_tensors(stats_path, stats.tensors())
+    stats = run_feature_stats(run_dir, pairs, config.std_floor)
     # prepare_data reads only max_frames and text_tokens from the config, which ours shares.
     data = prepare_data(pairs, stats, model_config, encoder, cache_dir)
     model = ContrastiveModel(model_config)

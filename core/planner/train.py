@@ -91,6 +91,18 @@ def sequence_features(q: np.ndarray) -> np.ndarray:
     return features_from_q(canonical).astype(np.float32)
 
 
+def run_feature_stats(run_dir: Path, pairs: Sequence[tuple[np.ndarray, str]],
+                      std_floor: float) -> FeatureStats:
+    """Feature statistics of a run: computed from `pairs` and saved on the first start, read
+    back when resuming (so a resumed run keeps its normalisation)."""
+    path = run_dir / "feature_stats.safetensors"
+    if path.exists():
+        return FeatureStats.from_tensors(load_tensors(path))
+    stats = FeatureStats.from_sequences([sequence_features(q) for q, _ in pairs], std_floor)
+    save_tensors(path, stats.tensors())
+    return stats
+
+
 def caption_features(encoder: TextEncoder, captions: Sequence[str], length: int,
                      cache_dir: Path | None, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """MiniLM token features (U, length, 384) float16 and masks (U, length) of `captions`,
@@ -263,13 +275,7 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
         pairs, val_pairs, data_hash = corpus_pairs(config.val_pairs, config.seed)
         cache_dir = cache_dir or default_cache_dir()
     encoder = encoder or TextEncoder()
-    stats_path = run_dir / "feature_stats.safetensors"
-    if stats_path.exists():  # resuming: the run's statistics, not recomputed ones
-        stats = FeatureStats.from_tensors(load_tensors(stats_path))
-    else:
-        stats = FeatureStats.from_sequences([sequence_features(q) for q, _ in pairs],
-                                            config.std_floor)
-        save_tensors(stats_path, stats.tensors())
+    stats = run_feature_stats(run_dir, pairs, config.std_floor)
     data = prepare_data(pairs, stats, model_config, encoder, cache_dir)
     val = None
     if val_pairs:
