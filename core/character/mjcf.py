@@ -10,8 +10,8 @@ Brax integrates damping implicitly only with its exact mass-matrix inverse, so t
 Brax's `matrix_inv_iterations` to 0. Two more settings came from the drop test
 (tests/test_physics.py): a small armature on every hinge (rotor inertia, which stops the 1 kg
 feet chattering against the floor under kp = 400) and stiffer contacts (solref time constant
-5 ms instead of 20 ms: a 0.3 m drop sinks 0.2 mm instead of 3 cm; it needs a physics step
-<= 2.5 ms).
+5 ms instead of 20 ms: a 0.3 m drop sinks 0.2 mm instead of 3 cm at 480 Hz; never below two
+physics steps, see `contact_solref`).
 """
 
 from __future__ import annotations
