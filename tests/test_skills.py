@@ -24,6 +24,7 @@ from core.skills.train import (
     make_rollout_loss,
     train,
 )
+from core.skills.warm_start import warm_start
 
 TINY_SKILL = SkillConfig(hidden=(32, 32), latent=8)
 FAST_SIM = SimConfig(substeps=4)
@@ -114,9 +115,27 @@ def test_optimising_on_a_fixed_window_lowers_the_loss(rollout_setup):
     assert losses[-1] < 0.9 * losses[0]
 
 
+def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, rollout_setup):
+    loss_fn, start = rollout_setup
+    bank = build_bank(library, loop_seconds=3.0, names=("walk", "walk_mirror"))
+    norm = normalizer_from_bank(bank)
+    params = init_params(TINY_SKILL, seed=0)
+    _, first = warm_start(params, SkillCVAE(TINY_SKILL), bank, norm, jax.random.PRNGKey(0),
+                          steps=3, batch=64, progress=False)
+    fitted, last = warm_start(params, SkillCVAE(TINY_SKILL), bank, norm, jax.random.PRNGKey(0),
+                              steps=300, batch=64, progress=False)
+    assert last < 0.5 * first
+    # Closed loop through the simulator: PD feed-forward beats "hold the current pose".
+    rollout = jax.jit(loss_fn)
+    key, window = jax.random.PRNGKey(3), jnp.asarray(start)
+    error_init = float(rollout(params, key, window)[1].body_error_m)
+    error_fitted = float(rollout(fitted, key, window)[1].body_error_m)
+    assert error_fitted < 0.8 * error_init
+
+
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
-                     checkpoint_every=1)
+                     checkpoint_every=1, warm_start_steps=3)
     train(config, TINY_SKILL, FAST_SIM, tmp_path, progress=False)
     resumed = train(replace(config, iterations=3), TINY_SKILL, FAST_SIM, tmp_path,
                     progress=False)

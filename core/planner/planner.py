@@ -130,32 +130,37 @@ class Planner:
                   jax.random.PRNGKey(0), ddim_steps=ddim_steps)
         return time.perf_counter() - start
 
-    def plan(self, texts: str | Sequence[str], num_frames: int, key: jax.Array, *,
-             ddim_steps: int = 50, guidance: float = 2.5, history: np.ndarray | None = None,
+    def plan(self, texts: str | Sequence[str], num_frames: int | Sequence[int], key: jax.Array,
+             *, ddim_steps: int = 50, guidance: float = 2.5, history: np.ndarray | None = None,
              waypoint: np.ndarray | Sequence[float] | None = None) -> Plan:
         """Sample plans of `num_frames` frames (1..max_frames) for one text or a list (B).
 
+        num_frames: one length, or for a list of texts one per text (B,): each row is then
+        sampled with its own frame mask and q comes back padded to the longest, row i valid
+        for its first num_frames[i] frames (the rest is the sampler's padding, meaningless).
         history: (k, 35) or (B, k, 35) q in any frame, 1 <= k < num_frames; waypoint: (2,) or
         (B, 2) [m] in the canonical frame (that of the history's first frame, if any).
-        Returns a Plan with q (num_frames, 35), or (B, num_frames, 35) for a list of texts.
+        Returns a Plan with q (num_frames, 35), or (B, max(num_frames), 35) for a list of texts.
         """
         single = isinstance(texts, str)
         texts = [texts] if single else list(texts)
         batch, frames = len(texts), self.config.max_frames
         if not texts:
             raise ValueError("need at least one text")
-        if not 1 <= num_frames <= frames:
+        if single and np.ndim(num_frames) != 0:
+            raise ValueError("one text takes one num_frames")
+        lengths = np.broadcast_to(np.asarray(num_frames, int), (batch,))
+        if lengths.min() < 1 or lengths.max() > frames:
             raise ValueError(f"num_frames must be in [1, {frames}], got {num_frames}")
         tokens, token_mask = encode_texts(self.encoder, texts, self.config.text_tokens)
-        known, raw, frame, hist = inpainting_targets(batch, frames, num_frames, history,
-                                                     waypoint)
-        frame_mask = np.broadcast_to(np.arange(frames) < num_frames, (batch, frames))
+        known, raw, frame, hist = inpainting_targets(batch, frames, lengths, history, waypoint)
+        frame_mask = np.arange(frames)[None] < lengths[:, None]
         q, features = _sample(self.model, self.schedule, self.params, self.stats.mean,
                               self.stats.std, jnp.asarray(tokens), jnp.asarray(token_mask),
                               jnp.asarray(frame_mask), jnp.asarray(known), jnp.asarray(raw),
                               key, jnp.float32(guidance), num_steps=ddim_steps)
-        q = np.asarray(q)[:, :num_frames]
-        features = np.asarray(features)[:, :num_frames]
+        q = np.asarray(q)[:, :lengths.max()]
+        features = np.asarray(features)[:, :lengths.max()]
         if hist is not None:
             k = hist.shape[1]
             canonical = np.asarray(frame.to_canonical(hist), np.float32)
@@ -170,19 +175,28 @@ class Planner:
         return Plan(q, features, frame, hist)
 
 
-def inpainting_targets(batch: int, frames: int, num_frames: int, history: np.ndarray | None,
+def waypoint_pinned_frames(num_frames: int) -> int:
+    """Frames of a plan of `num_frames` whose root x, y waypoint inpainting pins, at the end
+    to the target (and, without a history, as many at the start to the origin)."""
+    return max(1, math.ceil(WAYPOINT_FRACTION * num_frames))
+
+
+def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
+                       history: np.ndarray | None,
                        waypoint: np.ndarray | Sequence[float] | None):
-    """What `Planner.plan` inpaints: known (B, T, F) bool, their raw feature values (B, T, F),
-    the canonical frame (batched when there is a history, else the identity) and the history
-    (B, k, 35) float64 as given (or None). See the module docstring."""
+    """What `Planner.plan` inpaints for plans of num_frames (one, or (B,) one per row):
+    known (B, T, F) bool, their raw feature values (B, T, F), the canonical frame (batched
+    when there is a history, else the identity) and the history (B, k, 35) float64 as given
+    (or None). See the module docstring."""
+    lengths = np.broadcast_to(np.asarray(num_frames, int), (batch,))
     known = np.zeros((batch, frames, FEATURE_SIZE), bool)
     raw = np.zeros((batch, frames, FEATURE_SIZE), np.float32)
     frame, hist = CanonicalFrame.identity(), None
     if history is not None:
         hist = np.broadcast_to(np.asarray(history, np.float64), (batch, *np.shape(history)[-2:]))
         k = hist.shape[1]
-        if not 1 <= k < num_frames:
-            raise ValueError(f"history length must be in [1, {num_frames}), got {k}")
+        if not 1 <= k < lengths.min():
+            raise ValueError(f"history length must be in [1, {lengths.min()}), got {k}")
         if not np.all(np.isfinite(hist)):
             raise ValueError("history has non-finite values")
         canonical, frame = canonicalize(hist)
@@ -192,12 +206,13 @@ def inpainting_targets(batch: int, frames: int, num_frames: int, history: np.nda
         target = np.broadcast_to(np.asarray(waypoint, np.float32), (batch, 2))
         if not np.all(np.isfinite(target)):
             raise ValueError(f"waypoint must be finite, got {waypoint}")
-        n = max(1, math.ceil(WAYPOINT_FRACTION * num_frames))
-        if history is None:  # the start; with a history, the history is the start
-            known[:, :n, ROOT_XY] = True
-            raw[:, :n, ROOT_XY] = 0.0
-        known[:, num_frames - n:num_frames, ROOT_XY] = True
-        raw[:, num_frames - n:num_frames, ROOT_XY] = target[:, None]
+        for row, length in enumerate(lengths):
+            n = waypoint_pinned_frames(length)
+            if history is None:  # the start; with a history, the history is the start
+                known[row, :n, ROOT_XY] = True
+                raw[row, :n, ROOT_XY] = 0.0
+            known[row, length - n:length, ROOT_XY] = True
+            raw[row, length - n:length, ROOT_XY] = target[row]
     return known, raw, frame, hist
 
 

@@ -96,7 +96,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
     final = {k: float(np.mean([r[k] for r in tail]))
              for k in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate")}
     # A run continued from an exported checkpoint carries the wall time spent before it.
-    wall = float(sum(r["seconds"] for r in log)) + progress.get("earlier_wall_seconds", 0.0)
+    wall = (float(sum(r["seconds"] for r in log)) + progress.get("earlier_wall_seconds", 0.0)
+            + (progress.get("warm_start_seconds") or 0.0))
     info = {**progress, "wall_seconds": wall, "final_metrics_last_50": final}
     save_json(out_dir / "config.json", info)
     plot_curve(log, CURVE_PNG)
@@ -108,7 +109,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
         f"- Command: `.venv/bin/python -m core.skills.train --iterations "
         f"{progress['iteration']} --run-dir {run_dir} --export {out_dir}`",
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
-        "2-core development CPU (sum of per-iteration wall times)",
+        "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
+        f"- Warm start (core/skills/warm_start.py): {progress['train'].get('warm_start_steps', 0)}"
+        f" supervised steps, final RMS offset error {progress.get('warm_start_error_rad')} rad",
         f"- Data: motion library hash {progress['library_hash']} (all 40 clips, mirrored "
         "included; loops extended to "
         f"{progress['train']['loop_seconds']:g} s)",

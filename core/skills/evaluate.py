@@ -21,7 +21,13 @@ from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
 from core.sim.simulator import PARKED_PROJECTILE_Q, control_step, init, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
 from core.skills.observation import LinkState
-from core.skills.tracker import decode_skill, sim_link_state, track
+from core.skills.tracker import (
+    TrackTarget,
+    decode_skill,
+    reference_target,
+    sim_link_state,
+    track,
+)
 
 EVAL_SECONDS = 10.0
 LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn_left1",
@@ -29,13 +35,13 @@ LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn
 
 
 def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None):
-    """jit-compiled rollout(q0 (35,), qd0 (34,), ref LinkState (T+1, 13, ...), key)
+    """jit-compiled rollout(q0 (35,), qd0 (34,), ref TrackTarget (T+1, ...), key)
     -> simulated link positions (T, 13, 3)."""
     sim_config = replace(tracker.sim_config, projectile=perturbation is not None)
     sys = load_system(sim_config)
 
     @jax.jit
-    def rollout(q0: jax.Array, qd0: jax.Array, ref: LinkState, key: jax.Array) -> jax.Array:
+    def rollout(q0: jax.Array, qd0: jax.Array, ref: TrackTarget, key: jax.Array) -> jax.Array:
         if perturbation is not None:
             q0 = jnp.concatenate([q0, jnp.array(PARKED_PROJECTILE_Q)])
             qd0 = jnp.concatenate([qd0, jnp.zeros(6)])
@@ -54,7 +60,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
                              state, target, None)
             return (state, key), sim_link_state(state).pos
 
-        steps = ref.pos.shape[0] - 1
+        steps = ref.joints.shape[0] - 1
         _, pos = jax.lax.scan(step, (state, key), jnp.arange(steps))
         return pos
 
@@ -62,14 +68,15 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
 
 
 def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]:
-    """(q, qd, LinkState) of `frames` frames for clip `name`, and its own frame count."""
+    """(q, qd, TrackTarget) of `frames` frames for clip `name`, and its own frame count."""
     motion = library.motion(name, EVAL_SECONDS if library.is_loop(name) else None)
     own = motion.num_frames
     padded = library.motion(name, (frames - 1) / motion.fps)  # one-shots hold the last frame
     f32 = lambda x: jnp.asarray(x[:frames], jnp.float32)  # noqa: E731
     links = LinkState(f32(padded.link_pos), f32(padded.link_rot), f32(padded.link_vel),
                       f32(padded.link_ang_vel))
-    return (f32(padded.q), f32(padded.qd), links), min(own, frames)
+    q = f32(padded.q)
+    return (q, f32(padded.qd), reference_target(links, q)), min(own, frames)
 
 
 class ClipEvaluator:
@@ -81,9 +88,9 @@ class ClipEvaluator:
 
     def run(self, library: MotionLibrary, name: str, seed: int = 0) -> dict[str, float]:
         """Mean and max body-position error [m] over the clip, and whether it fell."""
-        (q, qd, links), own = reference(library, name, self.frames)
-        pos = np.asarray(self.rollout(q[0], qd[0], links, jax.random.PRNGKey(seed)))[: own - 1]
-        ref_pos = np.asarray(links.pos[1:own])
+        (q, qd, ref), own = reference(library, name, self.frames)
+        pos = np.asarray(self.rollout(q[0], qd[0], ref, jax.random.PRNGKey(seed)))[: own - 1]
+        ref_pos = np.asarray(ref.links.pos[1:own])
         error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
         finite = bool(np.isfinite(pos).all())
         fell = (not finite) or bool(np.any(np.asarray(has_fallen(pos, ref_pos))))
@@ -121,14 +128,14 @@ def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
 def tracking_speed(tracker: LoadedTracker, library: MotionLibrary) -> dict[str, float]:
     """Compile time and wall time to track 1 s (30 control steps) of walk, one character."""
     rollout = make_rollout(tracker, None)
-    (q, qd, links), _ = reference(library, "walk", 31)  # 30 control steps
+    (q, qd, ref), _ = reference(library, "walk", 31)  # 30 control steps
     key = jax.random.PRNGKey(0)
     start = time.perf_counter()
-    jax.block_until_ready(rollout(q[0], qd[0], links, key))
+    jax.block_until_ready(rollout(q[0], qd[0], ref, key))
     compile_s = time.perf_counter() - start
     times = []
     for _ in range(3):
         start = time.perf_counter()
-        jax.block_until_ready(rollout(q[0], qd[0], links, key))
+        jax.block_until_ready(rollout(q[0], qd[0], ref, key))
         times.append(time.perf_counter() - start)
     return {"compile_s": compile_s, "seconds_per_sim_second": float(np.median(times))}

@@ -19,6 +19,7 @@ from core.skills.observation import STATE_SIZE
 
 JOINTS = SKELETON.act_size  # 28
 SIM_INPUT_SIZE = STATE_SIZE + 2 * JOINTS  # link features + joint angles + joint rates
+TARGET_INPUT_SIZE = STATE_SIZE + JOINTS  # target link features + joint-angle differences
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,10 @@ class SkillConfig:
 
     hidden: tuple[int, ...] = (512, 512, 512)  # MLP widths, encoder and decoder (paper: 3 x 512)
     latent: int = 64  # skill embedding size (paper: 64)
-    kl_weight: float = 0.01  # lambda on KL(q(z|s,s*) || N(0, I)) (paper: 0.01)
+    # lambda (paper: 0.01) on KL(q(z|s,s*) || N(0, I)) per latent dimension (the summed KL
+    # over 64 dims against our per-step RMS losses collapsed the posterior: 0.06 nats in
+    # all after 330 iterations of an earlier run, leaving the decoder blind to the target).
+    kl_weight: float = 0.01
     action_scale: float = 0.5  # [rad] decoder output (tanh) times this = PD target offset
 
     def to_json(self) -> str:
@@ -65,7 +69,7 @@ class SkillCVAE(nn.Module):
 
     def encode(self, sim: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Posterior mean and log-variance (..., latent) from normalised sim (..., 251) and
-        target (..., 195) features."""
+        target (..., 223) features."""
         out = self.encoder(jnp.concatenate([sim, target], axis=-1))
         mean, log_var = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_var, -10.0, 5.0)

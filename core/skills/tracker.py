@@ -31,8 +31,20 @@ class Normalizer(NamedTuple):
 
     sim_mean: jax.Array  # (251,)
     sim_std: jax.Array  # (251,)
-    target_mean: jax.Array  # (195,)
-    target_std: jax.Array  # (195,)
+    target_mean: jax.Array  # (223,)
+    target_std: jax.Array  # (223,)
+
+
+class TrackTarget(NamedTuple):
+    """The next planned / reference frame the tracker is asked to reach."""
+
+    links: LinkState  # world-frame link states (13, ...)
+    joints: jax.Array  # (28,) [rad] hinge angles
+
+
+def reference_target(links: LinkState, q: jax.Array) -> TrackTarget:
+    """A TrackTarget from a reference frame's link states and its q (..., 35)."""
+    return TrackTarget(links, q[..., 7:])
 
 
 class StepInfo(NamedTuple):
@@ -50,21 +62,24 @@ def sim_link_state(state: Any) -> LinkState:
     return LinkState(pos, rot, vel, ang)
 
 
-def sim_features(sim: LinkState, target: LinkState, q: jax.Array, qd: jax.Array
+def sim_features(sim: LinkState, target: TrackTarget, q: jax.Array, qd: jax.Array
                  ) -> tuple[jax.Array, jax.Array]:
     """Unnormalised CVAE inputs: sim (251,) = link features + joint angles + joint rates,
-    target (195,) = next target link features, all in the sim heading frame."""
-    sim_obs, target_obs = observe(sim, target)
-    return jnp.concatenate([sim_obs, q[7:], qd[6:]], axis=-1), target_obs
+    target (223,) = next target link features + (target - sim) joint angles, in the sim
+    heading frame. The joint-angle difference is what a PD target offset must undo, so the
+    encoder gets it directly instead of having to infer it from 6D link rotations."""
+    sim_obs, target_obs = observe(sim, target.links)
+    return (jnp.concatenate([sim_obs, q[7:], qd[6:]], axis=-1),
+            jnp.concatenate([target_obs, target.joints - q[7:]], axis=-1))
 
 
-def normalized_inputs(norm: Normalizer, sim: LinkState, target: LinkState, q: jax.Array,
+def normalized_inputs(norm: Normalizer, sim: LinkState, target: TrackTarget, q: jax.Array,
                       qd: jax.Array) -> tuple[jax.Array, jax.Array]:
     sim_in, target_in = sim_features(sim, target, q, qd)
     return (sim_in - norm.sim_mean) / norm.sim_std, (target_in - norm.target_mean) / norm.target_std
 
 
-def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: LinkState,
+def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: TrackTarget,
            key: jax.Array | None) -> StepInfo:
     """PD targets for tracking `target` from `state`; z is sampled when `key` is given,
     the posterior mean otherwise."""
@@ -81,12 +96,12 @@ def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
     """PD targets (28,) [rad] for a given skill z (e.g. sampled from the prior)."""
     q, qd = humanoid_q(state), humanoid_qd(state)
     sim = sim_link_state(state)
-    sim_in, _ = normalized_inputs(norm, sim, sim, q, qd)
+    sim_in, _ = normalized_inputs(norm, sim, TrackTarget(sim, q[7:]), q, qd)
     return q[7:] + model.apply(params, sim_in, z, method=SkillCVAE.decode)
 
 
 def track(sim_config: SimConfig, sys: Any, model: SkillCVAE, params: Any, norm: Normalizer,
-          state: Any, target: LinkState, key: jax.Array | None) -> tuple[Any, StepInfo]:
+          state: Any, target: TrackTarget, key: jax.Array | None) -> tuple[Any, StepInfo]:
     """One closed-loop control step towards `target` (the next planned frame)."""
     info = policy(model, params, norm, state, target, key)
     return control_step(sim_config, sys, state, info.pd_targets), info

@@ -31,10 +31,11 @@ from core.checkpoint import load_json, save_json
 from core.data.library import load_library
 from core.rotations import rotation_6d
 from core.sim.simulator import SimConfig, init, load_system
-from core.skills.model import SIM_INPUT_SIZE, SkillConfig, SkillCVAE
-from core.skills.observation import STATE_SIZE, LinkState
+from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
+from core.skills.observation import LinkState
 from core.skills.references import ReferenceBank, build_bank, normalizer_from_bank, window_starts
-from core.skills.tracker import Normalizer, sim_link_state, track
+from core.skills.tracker import Normalizer, TrackTarget, sim_link_state, track
+from core.skills.warm_start import warm_start
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class TrainConfig:
     vel_weight: float = 0.08  # body linear velocity term (0.08)
     ang_weight: float = 0.02  # body angular velocity term (0.02)
     checkpoint_every: int = 25  # save resumable state this often [iterations]
+    warm_start_steps: int = 3000  # supervised PD feed-forward fit before physics (warm_start)
     seed: int = 0
 
 
@@ -102,7 +104,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             state, key = carry
             key, z_key = jax.random.split(key)
             target = jax.tree.map(lambda x: x[t + 1], ref)
-            state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
+            state, info = track(sim_config, sys, model, params, norm, state,
+                                TrackTarget(target, q[t + 1, 7:]), z_key)
             sim = sim_link_state(state)
             terms = tracking_terms(sim, target)
             error = mean_body_error(sim, target)
@@ -121,7 +124,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         # measured faster on this CPU than storing every substep's residuals.
         _, (loss, pos, rot, vel, ang, kl, error, reset) = jax.lax.scan(
             jax.checkpoint(step), (state, key), jnp.arange(config.window))
-        total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl)
+        total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl) / skill.latent
         metrics = Metrics(total, pos.mean(), rot.mean(), vel.mean(), ang.mean(), kl.mean(),
                           error.mean(), reset.mean())
         return total, metrics
@@ -138,7 +141,8 @@ class TrainState(NamedTuple):
 
 def init_params(skill: SkillConfig, seed: int) -> Any:
     model = SkillCVAE(skill)
-    return model.init(jax.random.PRNGKey(seed), jnp.zeros(SIM_INPUT_SIZE), jnp.zeros(STATE_SIZE))
+    return model.init(jax.random.PRNGKey(seed), jnp.zeros(SIM_INPUT_SIZE),
+                      jnp.zeros(TARGET_INPUT_SIZE))
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -216,9 +220,21 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         earlier_wall = float(loaded.info["wall_seconds"])
     state = TrainState(params, optimizer.init(params), first_iteration,
                        jax.random.PRNGKey(config.seed + 1 + first_iteration))
-    state = load_run(run_dir, state) or state
     configs = {"train": asdict(config), "skill": asdict(skill), "sim": asdict(sim_config),
                "library_hash": library.content_hash()}
+    resumed = load_run(run_dir, state)
+    if resumed is not None:
+        state = resumed
+        saved = load_json(run_dir / "progress.json")
+        for name in ("warm_start_error_rad", "warm_start_seconds"):
+            configs[name] = saved.get(name)
+    elif init_from is None and config.warm_start_steps > 0:
+        begin = time.perf_counter()
+        params, error = warm_start(params, model, bank, norm, jax.random.PRNGKey(config.seed + 7),
+                                   config.warm_start_steps, progress=progress)
+        state = state._replace(params=params, opt_state=optimizer.init(params))
+        configs["warm_start_error_rad"] = error
+        configs["warm_start_seconds"] = time.perf_counter() - begin
     if (run_dir / "progress.json").exists():  # keep what a resumed run was continued from
         earlier_wall = load_json(run_dir / "progress.json").get("earlier_wall_seconds", 0.0)
     configs["earlier_wall_seconds"] = earlier_wall

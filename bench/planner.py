@@ -1,0 +1,172 @@
+"""Planner evaluation: `python -m bench.planner [--json] [--quick] [--planner DIR]
+[--evaluator DIR]`.
+
+The paper's text-to-motion metrics under the contrastive evaluator (core/eval/): R-precision
+top-1/2/3 (each motion against its caption and 31 others), FID against the real motions,
+multimodal distance and diversity (300 pairs), for the real test motions and for planner
+samples of the test captions (each with its real motion's frame count), at 50 DDIM steps
+(the main table) and at 20 and 10; 3 repetitions with 95% intervals, each drawing fresh
+planner samples and fresh random pools / pairs. Then the waypoint task (200 targets uniform
+in a 6 m x 6 m square around the start, "a person walks forward", 196-frame plans; success
+= the final planned root within 0.5 m, true by construction under waypoint inpainting, so
+the root at the last frame it does not pin is scored too) and the time of one 196-frame
+plan (batch 1, with guidance) at 50, 10 and 20 steps. `--quick` shrinks the counts (stated
+in the output). Prints tables; with --json the last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from core.checkpoint import load_json
+from core.data.corpus import load_corpus
+from core.eval.benchmark_tasks import (
+    SCORE_NAMES,
+    WAYPOINT_HALF_SIDE,
+    WAYPOINT_RADIUS,
+    WAYPOINT_TEXT,
+    batched_plans,
+    last_free_frame,
+    peak_root_speed,
+    plan_seconds,
+    summarise,
+    text_motion_scores,
+    waypoint_success,
+    waypoint_targets,
+)
+from core.eval.evaluator import Evaluator
+from core.eval.metrics import Interval
+from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
+from core.planner.planner import Planner
+
+EVALUATOR_DIR = PLANNER_DIR.parent / "evaluator"
+STEPS = (50, 20, 10)  # DDIM step counts scored; the first is the main table's
+GUIDANCE = 2.5  # classifier-free guidance scale (Planner.plan's default)
+BATCH = 16  # texts per planner call (fixed: one compilation per step count)
+PLAN_FRAMES = 196  # frames (6.5 s) of the timed plans and of the waypoint plans
+SEED = 0
+
+
+def interval_json(value: Interval) -> dict[str, float | list[float]]:
+    return {"mean": value.mean, "half_width": value.half_width, "values": list(value.values)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="end with a JSON line")
+    parser.add_argument("--quick", action="store_true",
+                        help="64 test pairs, 1 repetition, 32 waypoint targets (stated)")
+    parser.add_argument("--planner", type=Path, default=PLANNER_DIR)
+    parser.add_argument("--evaluator", type=Path, default=EVALUATOR_DIR)
+    args = parser.parse_args()
+    start = time.perf_counter()
+    repetitions, waypoint_count = (1, 32) if args.quick else (3, 200)
+    planner = Planner.load(args.planner)
+    evaluator = Evaluator.load(args.evaluator, planner.encoder)
+    evaluator_info = load_json(args.evaluator / "config.json")
+    pairs = load_corpus().split("test")
+    if args.quick:
+        pick = np.random.default_rng(SEED).choice(len(pairs), 64, replace=False)
+        pairs = [pairs[i] for i in sorted(pick)]
+    captions = [p.caption for p in pairs]
+    lengths = [p.num_frames for p in pairs]
+    diversity_pairs = min(300, len(pairs))
+    print(f"{'QUICK run: ' if args.quick else ''}{len(pairs)} test pairs, {repetitions} "
+          f"repetition(s), {waypoint_count} waypoint targets, diversity over "
+          f"{diversity_pairs} pairs; planner iteration {planner.info.get('iterations')}, "
+          f"evaluator iteration {evaluator_info.get('iterations')}", flush=True)
+
+    speed = {steps: plan_seconds(planner, steps, PLAN_FRAMES, GUIDANCE)
+             for steps in (50, 10, 20)}
+
+    text_emb = evaluator.embed_texts(captions)
+    real_emb = evaluator.embed_motions([p.q for p in pairs])
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(SEED).spawn(repetitions)]
+    real = summarise([text_motion_scores(text_emb, real_emb, real_emb, rng, diversity_pairs)
+                      for rng in rngs])
+    del real["fid"]  # the real motions against themselves: 0 by construction
+    key = jax.random.PRNGKey(SEED)
+    planned: dict[int, dict[str, Interval]] = {}
+    for steps in STEPS:
+        scores = []
+        for rep, rng in enumerate(rngs):
+            plans = batched_plans(planner, captions, lengths,
+                                  jax.random.fold_in(jax.random.fold_in(key, steps), rep),
+                                  batch=BATCH, ddim_steps=steps, guidance=GUIDANCE,
+                                  desc=f"DDIM {steps}, repetition {rep + 1}/{repetitions}")
+            scores.append(text_motion_scores(text_emb, evaluator.embed_motions(plans),
+                                             real_emb, rng, diversity_pairs))
+        planned[steps] = summarise(scores)
+
+    targets = waypoint_targets(waypoint_count, np.random.default_rng(SEED + 1))
+    waypoint_plans = np.stack(batched_plans(
+        planner, [WAYPOINT_TEXT] * waypoint_count, [PLAN_FRAMES] * waypoint_count,
+        jax.random.fold_in(key, 1), batch=BATCH, ddim_steps=STEPS[0], guidance=GUIDANCE,
+        waypoints=targets, desc="waypoints"))
+    success = waypoint_success(waypoint_plans, targets)
+    free_frame = last_free_frame(PLAN_FRAMES)
+    free_success = waypoint_success(waypoint_plans, targets, free_frame)
+    peak_speed = peak_root_speed(waypoint_plans)
+
+    main_scores = planned[STEPS[0]]
+    print(f"\ntext-motion metrics, test split ({len(pairs)} pairs), mean ± 95% over "
+          f"{repetitions} repetition(s); planner: DDIM {STEPS[0]} steps, guidance {GUIDANCE}")
+    print(f"{'':16s}" + "".join(f"{name:>17s}" for name in SCORE_NAMES))
+    for name, scores in [("real", real)] + [(f"planner DDIM {s}", planned[s]) for s in STEPS]:
+        print(f"{name:16s}" + "".join(f"{scores.get(n, '-')!s:>17s}" for n in SCORE_NAMES))
+    timed = f"plan s ({PLAN_FRAMES} f, batch 1)"
+    print(f"\n{'DDIM steps':>10s} {timed:>24s} {'compile s':>10s}")
+    for steps in sorted(speed):
+        print(f"{steps:10d} {speed[steps]['seconds']:24.3f} {speed[steps]['compile_s']:10.1f}")
+    print(f"\nwaypoint task ({waypoint_count} targets in a {2 * WAYPOINT_HALF_SIDE:g} m square, "
+          f"'{WAYPOINT_TEXT}', {PLAN_FRAMES} frames, DDIM {STEPS[0]}), fraction with the "
+          f"root within {WAYPOINT_RADIUS} m of the target:\n"
+          f"  {'at the final frame (pinned by inpainting)':44s} {success.mean():.3f}\n"
+          f"  {f'at frame {free_frame} (the last one not pinned)':44s} "
+          f"{free_success.mean():.3f}\n"
+          f"  peak root speed: median {np.median(peak_speed):.2f} m/s, "
+          f"max {peak_speed.max():.2f} m/s")
+
+    result = {
+        "r_precision_real": {k: real[k].mean for k in ("top1", "top2", "top3")},
+        "r_precision_planner": {k: main_scores[k].mean for k in ("top1", "top2", "top3")},
+        "fid_planner": main_scores["fid"].mean,
+        "mm_dist_real": real["mm_dist"].mean,
+        "mm_dist_planner": main_scores["mm_dist"].mean,
+        "diversity_real": real["diversity"].mean,
+        "diversity_planner": main_scores["diversity"].mean,
+        "waypoint_plan_success": float(success.mean()),
+        "waypoint_plan_success_last_free_frame": float(free_success.mean()),
+        "waypoint_last_free_frame": free_frame,
+        "waypoint_peak_root_speed_median_mps": float(np.median(peak_speed)),
+        "waypoint_frames": PLAN_FRAMES,
+        **{f"plan_seconds_{s}_steps": speed[s]["seconds"] for s in sorted(speed)},
+        "compile_s": {str(s): speed[s]["compile_s"] for s in sorted(speed)},
+        "ddim_steps": STEPS[0],
+        "guidance_scale": GUIDANCE,
+        "planner_by_steps": {str(s): {"r_precision_top3": planned[s]["top3"].mean,
+                                      "fid": planned[s]["fid"].mean} for s in STEPS},
+        "intervals": {"real": {n: interval_json(v) for n, v in real.items()},
+                      **{f"planner_{s}_steps": {n: interval_json(v)
+                                                for n, v in planned[s].items()}
+                         for s in STEPS}},
+        "counts": {"test_pairs": len(pairs), "repetitions": repetitions,
+                   "r_precision_pool": 32, "diversity_pairs": diversity_pairs,
+                   "waypoint_targets": waypoint_count, "batch": BATCH},
+        "planner_iterations": planner.info.get("iterations"),
+        "evaluator_iterations": evaluator_info.get("iterations"),
+        "quick": args.quick,
+        "bench_seconds": time.perf_counter() - start,
+    }
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

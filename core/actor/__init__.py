@@ -1,0 +1,1 @@
+"""InsActor itself: instruction (+ waypoints, + simulated history) -> plan -> physics."""

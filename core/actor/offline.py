@@ -1,0 +1,59 @@
+"""Generate a whole simulated motion at once (what `POST /generate` returns).
+
+The same `Session` loop as the live stream, with plans sampled synchronously (no planner
+thread), as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from core.actor.actor import Actor
+from core.actor.session import Session
+
+
+@dataclass
+class Rollout:
+    """A generated motion and how it was made."""
+
+    q: np.ndarray  # (T, 35) simulated [m, rad], 30 fps, frame 0 = the start
+    link_pos: np.ndarray  # (T, 13, 3) [m]
+    link_rot: np.ndarray  # (T, 13, 4) wxyz
+    plans: list[dict[str, Any]]  # each: start frame, q (N, 35) world, seconds
+    waypoints_reached: list[int | None]  # per flag: the frame it was reached, or None
+    events: list[dict[str, Any]]
+    timings: dict[str, float] = field(default_factory=dict)  # [s]
+
+
+def generate(actor: Actor, instruction: str, seconds: float,
+             waypoints: list[tuple[float, float]] | None = None, seed: int = 0) -> Rollout:
+    """Simulate `seconds` of the instruction (and flags, in order) from standing at the origin."""
+    start = time.perf_counter()
+    session = Session(actor, seed=seed, instruction=instruction)
+    if waypoints:
+        session.set_waypoints(list(waypoints))
+    frames = [(session.q, session.pos, session.rot)]
+    reached: list[int | None] = [None] * len(waypoints or [])
+    events: list[dict[str, Any]] = []
+    plans: list[dict[str, Any]] = []
+    plan_seconds = 0.0
+    for _ in range(round(seconds * 30)):
+        frame = session.step()
+        frames.append((frame.q, frame.link_pos, frame.link_rot))
+        for event in frame.events:
+            events.append(event)
+            if event["type"] == "flag_reached":
+                reached[event["index"]] = event["frame"]
+            if event["type"] == "plan":
+                plan_seconds += event["seconds"]
+                plans.append({"start_frame": event["frame"], "q": session.plan.q,
+                              "seconds": event["seconds"]})
+    q, pos, rot = (np.stack(x) for x in zip(*frames, strict=True))
+    total = time.perf_counter() - start
+    return Rollout(q, pos, rot, plans, reached, events,
+                   {"total_s": total, "planning_s": plan_seconds,
+                    "simulation_s": total - plan_seconds})

@@ -1,0 +1,258 @@
+"""One simulated character following instructions and flags: InsActor's loop, live.
+
+    session = Session(actor, seed=0, planner_pool=pool)   # pool=None: plan synchronously
+    session.instruct("a person walks forward")            # any thread
+    frame = session.step()                                # the stepping thread, 30 per s
+
+Each `step` is one closed-loop control step (Algorithm 1): z = encoder(sim state, next
+planned frame), a = decoder(sim state, z), physics. Plans are autoregressive (Sec. 3.4):
+a plan of `plan_frames` is executed for `execute_frames`, then the next one, inpainted with
+the latest `history_frames` *simulated* frames as its history, takes over, so motion of any
+length is continuous and the plan follows what really happened in the physics.
+
+With a planner pool, plans are computed in the background while the character keeps
+tracking the current plan; the next plan is started `lookahead_frames` early and joined at
+the frame that corresponds to the time that has passed since its history was taken, so
+the stream never waits for the planner. A new instruction, new flags or a reset request a
+plan at once, from the current simulated state; the first pose of the new plan streams as
+soon as it is sampled (`docs/serving.md` has the measured latency).
+
+Flags are followed in order: the current flag is inpainted as the plan's waypoint (the root
+x, y of its last 25% of frames), and the next flag becomes the target once the pelvis is
+within `waypoint_reach_m` of it. Falls (the head more than 0.5 m below the plan's head for
+`fall_frames` frames in a row, `core.sim.falls`) and non-finite states reset the character
+to standing where it was, facing where it faced; the session goes on and reports it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import numpy as np
+
+from core.actor.actor import Actor
+from core.actor.targets import frame_at, plan_targets, waypoint_request
+from core.rotations import heading_angle
+from core.sim.falls import has_fallen
+from core.skills.tracker import TrackTarget
+
+DEFAULT_INSTRUCTION = "a person stands still"
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A plan placed in the world, ready to be joined."""
+
+    q: np.ndarray  # (T, 35) world frame; frames [0, k) are the history
+    targets: TrackTarget  # (T, ...) FK of q
+    history_frames: int  # k
+    requested_at: int  # session frame index of the history's last frame
+    generation: int  # command generation it was made for (stale plans are dropped)
+    seconds: float  # wall time of sampling
+    flag_index: int | None  # the flag it heads for, if any
+    waypoint_xy: np.ndarray | None  # (2,) world [m] where it was inpainted to end
+
+
+@dataclass
+class Frame:
+    """One simulated frame, as streamed."""
+
+    index: int  # frames since the session started
+    time_s: float  # index / 30 [s]
+    q: np.ndarray  # (35,) [m, rad]
+    link_pos: np.ndarray  # (13, 3) [m]
+    link_rot: np.ndarray  # (13, 4) wxyz
+    flag_index: int | None  # the flag being headed for, None without flags / all reached
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+class Session:
+    """A character's simulation state, its plans and its pending commands."""
+
+    def __init__(self, actor: Actor, seed: int = 0, instruction: str = DEFAULT_INSTRUCTION,
+                 planner_pool: ThreadPoolExecutor | None = None) -> None:
+        self.actor = actor
+        self.config = actor.config
+        self._pool = planner_pool
+        self._lock = threading.Lock()
+        self._commands: list[tuple[str, Any]] = []
+        self._key = jax.random.PRNGKey(seed)
+        self.instruction = instruction
+        self.waypoints: list[np.ndarray] = []
+        self.flag_index = 0
+        self.frame_index = 0
+        self.plan: PlanResult | None = None
+        self.plans_made = 0
+        self._cursor = 0  # plan frame the simulation is at
+        self._generation = 0
+        self._pending: Future | PlanResult | None = None
+        self._pending_generation = -1
+        self._fallen_frames = 0
+        self._events: list[dict[str, Any]] = []
+        self._reset_to(np.zeros(2), 0.0)
+
+    # Commands: safe from any thread, applied at the start of the next step.
+    def instruct(self, text: str) -> None:
+        self._command("instruct", text)
+
+    def set_waypoints(self, points: list[tuple[float, float]]) -> None:
+        self._command("waypoints", [np.asarray(p, np.float64) for p in points])
+
+    def push(self) -> None:
+        self._command("push", None)
+
+    def reset(self) -> None:
+        self._command("reset", None)
+
+    def _command(self, kind: str, value: Any) -> None:
+        with self._lock:
+            self._commands.append((kind, value))
+
+    # Stepping: one thread only.
+    def step(self) -> Frame:
+        """Advance one control step (1/30 s) and return the new frame."""
+        self._apply_commands()
+        self._join_plan()
+        if self._wants_next_plan():
+            self._request_plan("continue")
+            self._join_plan()
+        target = self._next_target()
+        state, q, pos, rot = self.actor.step(self.state, target)
+        self.frame_index += 1
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(pos))):
+            self._event("reset", reason="non-finite simulation state")
+            xy, yaw = self.q[:2], float(heading_angle(self.q[3:7]))
+            self._reset_to(xy, yaw)
+            self._request_plan("reset")
+        else:
+            self.state, self.q, self.pos, self.rot = state, q, pos, rot
+            self.history.append(q)
+            self._check_fall(target)
+            self._check_flag()
+        events, self._events = self._events, []
+        return Frame(self.frame_index, self.frame_index / 30.0, self.q, self.pos, self.rot,
+                     self.current_flag, events)
+
+    @property
+    def current_flag(self) -> int | None:
+        return self.flag_index if self.flag_index < len(self.waypoints) else None
+
+    def _apply_commands(self) -> None:
+        with self._lock:
+            commands, self._commands = self._commands, []
+        for kind, value in commands:
+            if kind == "instruct":
+                self.instruction = value
+                self._request_plan("instruction")
+            elif kind == "waypoints":
+                self.waypoints, self.flag_index = value, 0
+                self._request_plan("waypoints")
+            elif kind == "push":
+                self._key, key = jax.random.split(self._key)
+                self.state = self.actor.push(self.state, key)
+                self._event("push")
+            elif kind == "reset":
+                self._reset_to(np.zeros(2), 0.0)
+                self._event("reset", reason="requested")
+                self._request_plan("reset")
+
+    def _reset_to(self, xy: np.ndarray, yaw: float) -> None:
+        self.state = self.actor.standing(xy, yaw)
+        q = np.asarray(self.state.q[:35])
+        self.q = q
+        self.pos, self.rot = (np.asarray(x) for x in
+                              (self.state.x.pos[:13], self.state.x.rot[:13]))
+        self.history: deque[np.ndarray] = deque([q], maxlen=self.config.history_frames)
+        self.plan, self._fallen_frames = None, 0
+        self._hold = frame_at(plan_targets(np.stack([q, q])), 1)
+
+    # Planning.
+    def _request_plan(self, reason: str) -> None:
+        """Start a plan from the current simulated state (newer requests win)."""
+        self._generation += 1
+        self._key, key = jax.random.split(self._key)
+        history = np.stack(self.history)
+        flag = self.current_flag
+        args = (self.instruction, history, flag,
+                None if flag is None else self.waypoints[flag], key, self._generation,
+                self.frame_index)
+        self._pending_generation = self._generation
+        self._event("planning", reason=reason)
+        if self._pool is None:
+            self._pending = self._sample(*args)
+        else:
+            self._pending = self._pool.submit(self._sample, *args)
+
+    def _sample(self, instruction: str, history: np.ndarray, flag: int | None,
+                flag_xy: np.ndarray | None, key: jax.Array, generation: int,
+                requested_at: int) -> PlanResult:
+        c = self.config
+        start = time.perf_counter()
+        waypoint, frames = None, c.plan_frames
+        if flag_xy is not None:
+            waypoint, frames = waypoint_request(history, flag_xy, c.waypoint_speed_m_s,
+                                                self.actor.max_frames, c.min_plan_frames)
+        plan = self.actor.planner.plan(instruction, frames, key, ddim_steps=c.ddim_steps,
+                                       guidance=c.guidance, history=history,
+                                       waypoint=waypoint)
+        q = plan.in_world()
+        waypoint_world = None if waypoint is None else np.asarray(
+            plan.frame.xy_to_world(np.asarray(waypoint, np.float64)))
+        return PlanResult(q, plan_targets(q), len(history), requested_at, generation,
+                          time.perf_counter() - start, flag, waypoint_world)
+
+    def _join_plan(self) -> None:
+        pending = self._pending
+        if pending is None or (isinstance(pending, Future) and not pending.done()):
+            return
+        self._pending = None
+        result = pending.result() if isinstance(pending, Future) else pending
+        if result.generation != self._pending_generation:
+            return  # superseded by a newer command
+        # Plan frame k - 1 is the simulated frame `requested_at`; frames have passed since.
+        cursor = result.history_frames - 1 + (self.frame_index - result.requested_at)
+        self.plan, self._cursor = result, min(cursor, len(result.q) - 1)
+        self.plans_made += 1
+        self._event("plan", seconds=round(result.seconds, 4), frames=len(result.q),
+                    instruction=self.instruction, flag=result.flag_index)
+
+    def _wants_next_plan(self) -> bool:
+        if self.plan is None or self._pending is not None:
+            return self.plan is None and self._pending is None
+        c = self.config
+        lead = c.lookahead_frames if self._pool is not None else 0
+        switch_at = min(self.plan.history_frames - 1 + c.execute_frames, len(self.plan.q) - 1)
+        return self._cursor >= switch_at - lead
+
+    def _next_target(self) -> TrackTarget:
+        if self.plan is None:
+            return self._hold
+        self._cursor = min(self._cursor + 1, len(self.plan.q) - 1)
+        return frame_at(self.plan.targets, self._cursor)
+
+    # Monitoring.
+    def _check_fall(self, target: TrackTarget) -> None:
+        fallen = bool(has_fallen(self.pos, target.links.pos))
+        self._fallen_frames = self._fallen_frames + 1 if fallen else 0
+        if self._fallen_frames >= self.config.fall_frames:
+            self._event("fell")
+            self._reset_to(self.q[:2], float(heading_angle(self.q[3:7])))
+            self._request_plan("fell")
+
+    def _check_flag(self) -> None:
+        flag = self.current_flag
+        if flag is None:
+            return
+        if np.linalg.norm(self.q[:2] - self.waypoints[flag]) <= self.config.waypoint_reach_m:
+            self._event("flag_reached", index=flag)
+            self.flag_index += 1
+            self._request_plan("next flag" if self.current_flag is not None else "flags done")
+
+    def _event(self, kind: str, **data: Any) -> None:
+        self._events.append({"type": kind, "frame": self.frame_index, **data})

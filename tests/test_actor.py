@@ -1,0 +1,127 @@
+"""InsActor's live loop: plans tracked in physics, replanning, flags, pushes, falls, NaNs."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from core.actor.actor import Actor, ActorConfig
+from core.actor.offline import generate
+from core.actor.session import Session
+from core.actor.targets import plan_targets, waypoint_request
+from core.planner.planner import Planner
+from core.rotations import yaw_quat
+from core.skills.checkpoint import load_tracker
+
+# Short plans and few DDIM steps: these tests check the loop, not the motion quality.
+FAST = ActorConfig(plan_frames=40, execute_frames=20, history_frames=5, lookahead_frames=5,
+                   ddim_steps=4, min_plan_frames=30)
+
+
+@pytest.fixture(scope="module")
+def actor(checkpoints: Path) -> Actor:
+    return Actor(Planner.load(checkpoints / "planner"), load_tracker(checkpoints / "tracker"),
+                 FAST)
+
+
+def _standing_q(x: float, y: float, yaw: float) -> np.ndarray:
+    q = np.zeros(35)
+    q[:3] = (x, y, 0.88)
+    q[3:7] = yaw_quat(np.array(yaw))
+    return q
+
+
+def test_waypoint_request_sizes_the_plan_and_clamps_far_flags():
+    history = np.stack([_standing_q(1.0, 2.0, np.pi / 2)] * 3)  # facing +y
+    # 1.8 m straight ahead (world +y) is +x in the canonical frame.
+    waypoint, frames = waypoint_request(history, np.array([1.0, 3.8]), 1.2, 196, 45)
+    np.testing.assert_allclose(waypoint, [1.8, 0.0], atol=1e-5)
+    assert frames == 3 + 60  # 1.8 m at 1.2 m/s reached by 75% of the new frames
+    far, frames = waypoint_request(history, np.array([1.0 - 40.0, 2.0]), 1.2, 196, 45)
+    reach = 1.2 * 0.75 * (196 - 3) / 30
+    np.testing.assert_allclose(far, [0.0, reach], atol=1e-4)  # world -x = canonical +y
+    assert frames == 196
+    _, frames = waypoint_request(history, np.array([1.0, 2.1]), 1.2, 196, 45)
+    assert frames == 45
+
+
+def test_plan_targets_follow_the_plan():
+    q = np.stack([_standing_q(0.03 * t, 0.0, 0.0) for t in range(10)])
+    targets = plan_targets(q)
+    np.testing.assert_allclose(targets.joints, q[:, 7:])
+    np.testing.assert_allclose(targets.links.pos[:, 0], q[:, :3], atol=1e-6)
+    np.testing.assert_allclose(targets.links.vel[:, :, 0], 0.9, atol=1e-4)  # 0.03 m x 30 fps
+
+
+def test_generate_is_continuous_across_replans(actor: Actor):
+    rollout = generate(actor, "a person walks forward", seconds=2.0, seed=0)
+    assert rollout.q.shape == (61, 35) and np.all(np.isfinite(rollout.q))
+    assert len(rollout.plans) >= 3  # 60 frames, a new plan every 20
+    # Each plan starts from the simulated history: its first frames are simulated frames.
+    for plan in rollout.plans[1:]:
+        start = plan["start_frame"]
+        np.testing.assert_allclose(plan["q"][FAST.history_frames - 1], rollout.q[start],
+                                   atol=1e-5)
+    # No jumps: the pelvis moves less than 0.2 m between frames (6 m/s).
+    assert np.max(np.linalg.norm(np.diff(rollout.q[:, :3], axis=0), axis=1)) < 0.2
+
+
+def test_commands_take_effect_from_the_current_state(actor: Actor):
+    session = Session(actor, seed=1)
+    for _ in range(5):
+        session.step()
+    session.instruct("a person runs")
+    frame = session.step()
+    kinds = [e["type"] for e in frame.events]
+    assert kinds[:2] == ["planning", "plan"] and session.instruction == "a person runs"
+    session.push()
+    frame = session.step()
+    assert "push" in [e["type"] for e in frame.events]
+    box_speed = float(jnp.linalg.norm(session.state.qd[34:37]))
+    assert box_speed > 3.0  # thrown at ~5 m/s
+    session.reset()
+    frame = session.step()
+    assert [e["type"] for e in frame.events][:1] == ["reset"]
+    assert np.linalg.norm(frame.q[:2]) < 0.05
+
+
+def test_flags_are_followed_in_order(actor: Actor):
+    session = Session(actor, seed=2)
+    session.set_waypoints([(0.1, 0.0), (30.0, 0.0)])  # the first is where it stands
+    frame = session.step()
+    reached = [e for e in frame.events if e["type"] == "flag_reached"]
+    assert [e["index"] for e in reached] == [0] and frame.flag_index == 1
+    next_frame = session.step()
+    plans = [e for e in next_frame.events if e["type"] == "plan"]
+    assert plans and plans[-1]["flag"] == 1
+
+
+def test_non_finite_states_and_falls_reset_the_character(actor: Actor):
+    session = Session(actor, seed=3)
+    session.step()
+    session.state = session.state.replace(qd=session.state.qd.at[6].set(jnp.nan))
+    frame = session.step()
+    assert any(e["type"] == "reset" and "non-finite" in e["reason"] for e in frame.events)
+    assert np.all(np.isfinite(frame.q)) and np.all(np.isfinite(frame.link_pos))
+    lying = Session(Actor(actor.planner, actor.tracker, replace(FAST, fall_frames=1)), seed=4)
+    lying.step()
+    q = lying.state.q.at[2].set(0.15).at[3:7].set(jnp.array([0.7071, 0.0, 0.7071, 0.0]))
+    lying.state = lying.state.replace(q=q)
+    events = [e["type"] for _ in range(3) for e in lying.step().events]
+    assert "fell" in events
+
+
+def test_background_planning_joins_at_the_elapsed_frame(actor: Actor):
+    with ThreadPoolExecutor(1) as pool:
+        session = Session(actor, seed=5, instruction="a person walks forward",
+                          planner_pool=pool)
+        frames = [session.step() for _ in range(60)]
+    plans = [e for f in frames for e in f.events if e["type"] == "plan"]
+    assert len(plans) >= 2
+    assert [f.index for f in frames] == list(range(1, 61))
+    assert all(np.all(np.isfinite(f.q)) for f in frames)
