@@ -8,8 +8,9 @@ samples of the test captions (each with its real motion's frame count), at 50 DD
 (the main table) and at 20 and 10; 3 repetitions with 95% intervals, each drawing fresh
 planner samples and fresh random pools / pairs. Then the waypoint task (200 targets uniform
 in a 6 m x 6 m square around the start, "a person walks forward", 196-frame plans; success
-= the final planned root within 0.5 m, true by construction under waypoint inpainting, so
-the root at the last frame it does not pin is scored too) and the time of one 196-frame
+= the planned root within 0.5 m of the target at the last frame inpainting does not pin:
+the final frame itself is pinned to the target, so it succeeds by construction and is
+reported only beside it) and the time of one 196-frame
 plan (batch 1, with guidance) at 50, 10 and 20 steps. `--quick` shrinks the counts (stated
 in the output). Prints tables; with --json the last line is one JSON object.
 """
@@ -141,8 +142,10 @@ def main() -> None:
         "mm_dist_planner": main_scores["mm_dist"].mean,
         "diversity_real": real["diversity"].mean,
         "diversity_planner": main_scores["diversity"].mean,
-        "waypoint_plan_success": float(success.mean()),
-        "waypoint_plan_success_last_free_frame": float(free_success.mean()),
+        # The headline is the planner's own arrival (the last frame it chooses freely): the
+        # final frame is pinned to the target by inpainting, so it always succeeds.
+        "waypoint_plan_success": float(free_success.mean()),
+        "waypoint_plan_success_pinned_final_frame": float(success.mean()),
         "waypoint_last_free_frame": free_frame,
         "waypoint_peak_root_speed_median_mps": float(np.median(peak_speed)),
         "waypoint_frames": PLAN_FRAMES,
