@@ -184,6 +184,10 @@ class Session:
                 self.frame_index)
         self._pending_generation = self._generation
         self._event("planning", reason=reason)
+        if isinstance(self._pending, Future):
+            # Superseded: if it has not started, it never will (a shared pool would
+            # otherwise sample every plan a flood of commands asked for).
+            self._pending.cancel()
         if self._pool is None:
             self._pending = self._sample(*args)
         else:

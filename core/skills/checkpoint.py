@@ -80,7 +80,8 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
-def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
+def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
+                      curve_png: Path = CURVE_PNG) -> None:
     """Write params.safetensors, config.json and card.md for the run's latest state."""
     from flax import serialization
 
@@ -100,7 +101,7 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR) -> None:
             + (progress.get("warm_start_seconds") or 0.0))
     info = {**progress, "wall_seconds": wall, "final_metrics_last_50": final}
     save_json(out_dir / "config.json", info)
-    plot_curve(log, CURVE_PNG)
+    plot_curve(log, curve_png)
     card = [
         "# Skill tracker checkpoint",
         "",

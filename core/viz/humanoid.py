@@ -96,7 +96,7 @@ class HumanoidDrawer:
 
     def __init__(
         self,
-        server: viser.ViserServer,
+        server: viser.ViserServer | viser.ClientHandle,
         prefix: str = HUMANOID_PREFIX,
         color: Rgb | None = None,
         opacity: float | None = None,
@@ -106,7 +106,8 @@ class HumanoidDrawer:
         first `update`).
 
         Args:
-            server: the Viser server whose (shared) scene the character lives in.
+            server: the Viser server whose (shared) scene the character lives in, or one
+                client (browser tab), whose own scene only that tab sees.
             prefix: scene-tree name of the character's root node; unique per character.
             color: one sRGB colour for every link; None for the per-part palette.
             opacity: 0 (invisible) to 1; None for opaque. Translucent characters neither

@@ -1,0 +1,43 @@
+"""Server settings: defaults, overridden by INSACTOR_* environment variables and then by the
+command line (`python -m server --help`).
+
+    INSACTOR_API_PORT=9000 INSACTOR_MAX_SESSIONS=2 python -m server
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
+from core.skills.checkpoint import DEFAULT_DIR as TRACKER_DIR
+
+FPS = 30  # frames per second of every stream and motion (the planner's and tracker's rate)
+
+
+class Settings(BaseSettings):
+    """Everything the server can be told; /api/info reports the values in use."""
+
+    model_config = SettingsConfigDict(env_prefix="INSACTOR_", frozen=True)
+
+    host: str = Field("127.0.0.1", description="address both servers bind (loopback only)")
+    api_port: int = Field(8000, ge=1, le=65535, description="FastAPI (REST, /ws, pages)")
+    viser_port: int = Field(8080, ge=1, le=65535, description="the Viser 3D scene")
+    viser: bool = Field(True, description="serve the Viser scene at all")
+    max_sessions: int = Field(4, ge=1, le=64, description="live characters at once: "
+                              "websocket sessions and Viser tabs together")
+    planner_workers: int = Field(1, ge=1, le=8, description="threads sampling plans for all "
+                                 "live sessions")
+    generate_queue: int = Field(4, ge=1, le=64, description="POST /generate requests running or "
+                                "waiting; more get 503")
+    planner_dir: Path = Field(PLANNER_DIR, description="planner checkpoint directory")
+    tracker_dir: Path = Field(TRACKER_DIR, description="tracker checkpoint directory")
+    max_instruction_chars: int = Field(300, ge=1, description="longest instruction [characters]")
+    max_waypoints: int = Field(16, ge=1, description="most flags per request or session")
+    max_seconds: float = Field(30.0, gt=0, description="longest POST /generate motion [s]")
+    coordinate_bound_m: float = Field(50.0, gt=0, description="waypoints need |x|, |y| <= this "
+                                      "[m]")
+    jax_cache_dir: Path = Field(Path.home() / ".cache" / "insactor" / "jax",
+                                description="JAX persistent compilation cache (fast restarts)")
