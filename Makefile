@@ -5,7 +5,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
-.PHONY: demo test data lint bench-character docs-images train-tracker train-planner clean-venv
+.PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
+	train-evaluator bench-tracker bench-planner bench-serving browser clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,9 +17,13 @@ $(INSTALLED): requirements.lock pyproject.toml
 	touch $(INSTALLED)
 
 demo: $(INSTALLED)
-	$(PY) -m core.viz.play_clip
+	$(PY) -m server
 
-test: $(INSTALLED)
+# The browser tests drive headless Chromium (Debian package); install it when missing.
+browser:
+	command -v chromium >/dev/null || { apt-get update -qq && apt-get install -y -qq chromium; }
+
+test: $(INSTALLED) browser
 	$(PY) -m ruff check .
 	$(PY) -m core.character.mjcf --check
 	$(PY) -m pytest -q
@@ -33,10 +38,23 @@ bench-character: $(INSTALLED)
 	$(PY) -m bench.character
 
 train-tracker: $(INSTALLED)
-	$(PY) -m core.skills.train --export checkpoints/tracker
+	$(PY) -m core.skills.train --run-dir runs/tracker --export checkpoints/tracker
 
 train-planner: $(INSTALLED)
 	$(PY) -m core.planner.train --iterations 6000 --run-dir runs/planner --export checkpoints/planner
+
+train-evaluator: $(INSTALLED)
+	$(PY) -m core.eval.train_evaluator --iterations 1000 --run-dir runs/evaluator \
+		--export checkpoints/evaluator
+
+bench-tracker: $(INSTALLED)
+	$(PY) -m bench.tracker
+
+bench-planner: $(INSTALLED)
+	$(PY) -m bench.planner
+
+bench-serving: $(INSTALLED)
+	$(PY) -m bench.serving
 
 docs-images: $(INSTALLED)
 	$(PY) -m core.viz.render_character docs/images/humanoid.png

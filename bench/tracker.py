@@ -11,12 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
 from core.data.library import load_library
 from core.sim.perturbation import PerturbationConfig
-from core.skills.checkpoint import load_tracker
+from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import LOCOMOTION, ClipEvaluator, random_skills, tracking_speed
 
 
@@ -27,9 +28,11 @@ def main() -> None:
                         help="perturbed runs per locomotion clip")
     parser.add_argument("--quick", action="store_true",
                         help="base clips only, 2 perturbed runs (stated in the output)")
+    parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
+                        help="checkpoint directory (default: the committed one)")
     args = parser.parse_args()
     start = time.perf_counter()
-    tracker = load_tracker()
+    tracker = load_tracker(args.tracker)
     library = load_library()
     names = library.base_names if args.quick else library.names
     runs = 2 if args.quick else args.perturbed_runs

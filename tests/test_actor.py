@@ -62,13 +62,15 @@ def test_generate_is_continuous_across_replans(actor: Actor):
     rollout = generate(actor, "a person walks forward", seconds=2.0, seed=0)
     assert rollout.q.shape == (61, 35) and np.all(np.isfinite(rollout.q))
     assert len(rollout.plans) >= 3  # 60 frames, a new plan every 20
-    # Each plan starts from the simulated history: its first frames are simulated frames.
+    # Each plan starts from the simulated history: its first frames are simulated frames
+    # (after a fall and reset, the history is the one reset frame).
     for plan in rollout.plans[1:]:
         start = plan["start_frame"]
-        np.testing.assert_allclose(plan["q"][FAST.history_frames - 1], rollout.q[start],
+        np.testing.assert_allclose(plan["q"][plan["history_frames"] - 1], rollout.q[start],
                                    atol=1e-5)
-    # No jumps: the pelvis moves less than 0.2 m between frames (6 m/s).
-    assert np.max(np.linalg.norm(np.diff(rollout.q[:, :3], axis=0), axis=1)) < 0.2
+    # No jumps: the pelvis moves less than 0.2 m (6 m/s) over the ground between frames
+    # (a fall's reset to standing lifts it, but where it lay).
+    assert np.max(np.linalg.norm(np.diff(rollout.q[:, :2], axis=0), axis=1)) < 0.2
 
 
 def test_commands_take_effect_from_the_current_state(actor: Actor):

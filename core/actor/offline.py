@@ -23,7 +23,9 @@ class Rollout:
     q: np.ndarray  # (T, 35) simulated [m, rad], 30 fps, frame 0 = the start
     link_pos: np.ndarray  # (T, 13, 3) [m]
     link_rot: np.ndarray  # (T, 13, 4) wxyz
-    plans: list[dict[str, Any]]  # each: start frame, q (N, 35) world, seconds
+    # each: start_frame (the simulated frame its history ends at), q (N, 35) world,
+    # history_frames (k: q[k - 1] is that simulated frame), seconds
+    plans: list[dict[str, Any]]
     waypoints_reached: list[int | None]  # per flag: the frame it was reached, or None
     events: list[dict[str, Any]]
     timings: dict[str, float] = field(default_factory=dict)  # [s]
@@ -51,6 +53,7 @@ def generate(actor: Actor, instruction: str, seconds: float,
             if event["type"] == "plan":
                 plan_seconds += event["seconds"]
                 plans.append({"start_frame": event["frame"], "q": session.plan.q,
+                              "history_frames": session.plan.history_frames,
                               "seconds": event["seconds"]})
     q, pos, rot = (np.stack(x) for x in zip(*frames, strict=True))
     total = time.perf_counter() - start
