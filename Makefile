@@ -59,6 +59,7 @@ bench-serving: $(INSTALLED)
 docs-images: $(INSTALLED)
 	$(PY) -m core.viz.render_character docs/images/humanoid.png
 	$(PY) -m core.viz.render_character docs/images/walk.png --clip walk --frame 18
+	$(PY) -m core.viz.scene_screenshot docs/images/scene.png
 
 clean-venv:
 	rm -rf $(VENV)

@@ -63,6 +63,8 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="end with a JSON line")
     parser.add_argument("--quick", action="store_true",
                         help="64 test pairs, 1 repetition, 32 waypoint targets (stated)")
+    parser.add_argument("--pairs", type=int, default=None,
+                        help="a fixed random subset of this many test pairs (default: all)")
     parser.add_argument("--planner", type=Path, default=PLANNER_DIR)
     parser.add_argument("--evaluator", type=Path, default=EVALUATOR_DIR)
     args = parser.parse_args()
@@ -72,8 +74,9 @@ def main() -> None:
     evaluator = Evaluator.load(args.evaluator, planner.encoder)
     evaluator_info = load_json(args.evaluator / "config.json")
     pairs = load_corpus().split("test")
-    if args.quick:
-        pick = np.random.default_rng(SEED).choice(len(pairs), 64, replace=False)
+    subset = 64 if args.quick else args.pairs
+    if subset is not None and subset < len(pairs):
+        pick = np.random.default_rng(SEED).choice(len(pairs), subset, replace=False)
         pairs = [pairs[i] for i in sorted(pick)]
     captions = [p.caption for p in pairs]
     lengths = [p.num_frames for p in pairs]

@@ -16,9 +16,9 @@ import time
 import numpy as np
 import pytest
 
+from core.viz.cdp import Browser
 from core.viz.humanoid import LEFT_COLOR, RIGHT_COLOR, TORSO_COLOR
 from server.scene import FLAG_COLOR
-from tests.cdp import Browser
 from tests.live_server import live_server, loopback_settings
 
 WIDTH, HEIGHT = 960, 640  # window; the page is a little shorter

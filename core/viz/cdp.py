@@ -1,5 +1,5 @@
 """Headless Chromium driven over the DevTools protocol (CDP) with the `websockets` package,
-for browser tests without Playwright (not in requirements.lock): navigate, evaluate
+for browser tests and pictures without Playwright (not in requirements.lock): navigate, evaluate
 JavaScript, click, type, take screenshots.
 
     with Browser(width=900, height=640) as page:
