@@ -1,0 +1,68 @@
+"""Waypoints in physics: `python -m bench.actor [--json] [--targets N] [--seconds S]`.
+
+The paper's waypoint task on the whole system (planner + tracker + simulation, as
+`POST /generate` runs it): targets uniform in a 6 m x 6 m square around the start, the
+instruction "a person walks forward", and success when the simulated pelvis comes within
+0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
+and how long the motion took to generate. Prints a table; with --json the last line is one
+JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from core.actor.actor import Actor, ActorConfig
+from core.actor.offline import generate
+from core.eval.benchmark_tasks import waypoint_targets
+from core.planner.planner import Planner
+from core.skills.checkpoint import load_tracker
+
+INSTRUCTION = "a person walks forward"
+SEED = 0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--targets", type=int, default=50)
+    parser.add_argument("--seconds", type=float, default=10.0, help="time allowed per target")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    actor = Actor(Planner.load(), load_tracker(), ActorConfig())
+    actor.warm_up()
+    targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
+    reached, frames, falls, wall = [], [], 0, []
+    for k, target in enumerate(tqdm(targets, desc="waypoints")):
+        rollout = generate(actor, INSTRUCTION, args.seconds, [tuple(map(float, target))],
+                           seed=SEED + k)
+        hit = rollout.waypoints_reached[0]
+        reached.append(hit is not None)
+        if hit is not None:
+            frames.append(hit)
+        falls += sum(e["type"] == "fell" for e in rollout.events)
+        wall.append(rollout.timings["total_s"])
+    result = {
+        "waypoint_success_sim": float(np.mean(reached)),
+        "targets": args.targets,
+        "seconds_allowed": args.seconds,
+        "median_seconds_to_reach": float(np.median(frames) / 30.0) if frames else None,
+        "falls": int(falls),
+        "generate_seconds_per_episode_median": float(np.median(wall)),
+        "ddim_steps": actor.config.ddim_steps,
+        "bench_seconds": time.perf_counter() - start,
+    }
+    print(f"{INSTRUCTION!r}, {args.targets} targets in a 6 m square, {args.seconds:g} s each: "
+          f"reached {result['waypoint_success_sim']:.3f}, falls {falls}, generation "
+          f"{result['generate_seconds_per_episode_median']:.1f} s per episode (median)")
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
