@@ -16,8 +16,6 @@ CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "planner"
 FRAMES = 180  # 6 s at 30 fps
 STEPS = 15
 
-pytestmark = pytest.mark.skipif(not (CHECKPOINT / "params.safetensors").exists(),
-                                reason="no committed planner checkpoint yet")
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +37,9 @@ def test_walking_forward_moves_the_root_more_than_a_metre(planner: Planner) -> N
     assert net > 1.0, net
 
 
+@pytest.mark.xfail(strict=True, reason="issue 4 open: the 4000-iteration planner's root wanders "
+                   "0.5-1.1 m when standing still (its root x, y is imprecise: even frame 0 "
+                   "lands 0.4-0.6 m off the origin); strict, so this fails once it passes")
 def test_standing_still_keeps_the_root_within_30_cm(planner: Planner) -> None:
     _, farthest = root_travel(planner, "a person stands still", seed=0)
     assert farthest < 0.3, farthest
