@@ -42,7 +42,7 @@ from core.skills.warm_start import warm_start
 class TrainConfig:
     """Optimisation settings (paper values where it gives them)."""
 
-    iterations: int = 3000  # optimiser steps
+    iterations: int = 2000  # optimiser steps (4.4 s each alone on 2 cores: ~2.5 h)
     batch: int = 4  # rollout windows per step (paper: 300 on an A100; 2 CPU cores here)
     window: int = 24  # control steps per rollout window (0.8 s at 30 Hz)
     truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
