@@ -92,7 +92,10 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
     save_tensors(out_dir / "params.safetensors",
                  {"params": state["params"], "normalizer": normalizer},
                  metadata={"iteration": str(progress["iteration"])})
-    log = [r for r in read_log(run_dir) if r["iteration"] <= progress["iteration"]]
+    # A run killed between checkpoints logged iterations it then redid on resuming: the
+    # last record of each iteration is the one the saved state continues.
+    latest = {r["iteration"]: r for r in read_log(run_dir)}
+    log = [latest[i] for i in sorted(latest) if i <= progress["iteration"]]
     tail = log[-50:]
     final = {k: float(np.mean([r[k] for r in tail]))
              for k in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate")}
