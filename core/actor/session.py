@@ -40,6 +40,7 @@ from core.actor.actor import Actor
 from core.actor.targets import frame_at, plan_targets, waypoint_request
 from core.rotations import heading_angle
 from core.sim.falls import has_fallen
+from core.sim.simulator import humanoid_q, link_frames
 from core.skills.tracker import TrackTarget
 
 DEFAULT_INSTRUCTION = "a person stands still"
@@ -164,10 +165,9 @@ class Session:
 
     def _reset_to(self, xy: np.ndarray, yaw: float) -> None:
         self.state = self.actor.standing(xy, yaw)
-        q = np.asarray(self.state.q[:35])
+        q = np.asarray(humanoid_q(self.state))
         self.q = q
-        self.pos, self.rot = (np.asarray(x) for x in
-                              (self.state.x.pos[:13], self.state.x.rot[:13]))
+        self.pos, self.rot = (np.asarray(x) for x in link_frames(self.state))
         self.history: deque[np.ndarray] = deque([q], maxlen=self.config.history_frames)
         self.plan, self._fallen_frames = None, 0
         self._hold = frame_at(plan_targets(np.stack([q, q])), 1)
@@ -227,8 +227,10 @@ class Session:
                     instruction=self.instruction, flag=result.flag_index)
 
     def _wants_next_plan(self) -> bool:
-        if self.plan is None or self._pending is not None:
-            return self.plan is None and self._pending is None
+        if self._pending is not None:
+            return False
+        if self.plan is None:
+            return True
         c = self.config
         lead = c.lookahead_frames if self._pool is not None else 0
         switch_at = min(self.plan.history_frames - 1 + c.execute_frames, len(self.plan.q) - 1)
