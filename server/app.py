@@ -47,7 +47,8 @@ def create_app(settings: Settings | None = None, actor_factory: ActorFactory | N
         configure_jax_cache(settings)
         actor = await asyncio.to_thread(factory, settings, report)
         warm_up_s = await asyncio.to_thread(warm_up, actor, report)
-        sessions = SessionManager(actor, settings.max_sessions, settings.planner_workers)
+        sessions = SessionManager(actor, settings.max_sessions, settings.planner_workers,
+                                  settings.stepping_lanes)
         generator = Generator(actor, settings.generate_queue)
         app.state.runtime = Runtime(settings, Limits.from_settings(settings), actor, sessions,
                                     warm_up_s, generator)

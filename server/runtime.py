@@ -43,7 +43,7 @@ def load_actor(settings: Settings, report: Report) -> Actor:
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:
-    """Compile what sessions use; returns seconds per part."""
+    """Compile what sessions and /generate use; returns seconds per part."""
     report("compiling (cached after the first start)")
     return actor.warm_up(report=lambda name, seconds: report(f"  {name}: {seconds:.1f} s"))
 

@@ -26,6 +26,7 @@ import trimesh
 import viser
 
 from core.actor.session import Frame, Session
+from core.character.mjcf import PROJECTILE_HALF_SIZE
 from core.viz.humanoid import (
     GHOST_COLOR,
     GHOST_OPACITY,
@@ -45,6 +46,8 @@ log = logging.getLogger(__name__)
 warnings.filterwarnings("ignore", message="Queued a .* on a closed connection")
 
 FLAGS_NODE = "/flags"
+BOX_NODE = "/box"  # the thrown box, shown while it is simulated (after Push)
+BOX_COLOR = (186, 140, 82)
 PLAN_PATH_NODE = "/plan_path"
 FLAG_COLOR = (220, 36, 52)  # sRGB: flags still to visit (no part of the humanoid is red)
 REACHED_FLAG_COLOR = (140, 140, 140)
@@ -162,6 +165,9 @@ class Tab:
         self.ghost = HumanoidDrawer(client, GHOST_PREFIX, color=GHOST_COLOR,
                                     opacity=GHOST_OPACITY)
         self.ghost.visible = False
+        self._box = client.scene.add_box(BOX_NODE, color=BOX_COLOR,
+                                         dimensions=(2 * PROJECTILE_HALF_SIZE,) * 3,
+                                         visible=False)
         self._build_panel()
         self._frame_camera(np.zeros(3))
         client.scene.on_click()(self._on_click)
@@ -252,6 +258,10 @@ class Tab:
     def _on_frame(self, frame: Frame) -> None:
         self._link_pos = frame.link_pos
         self.character.update(frame.link_pos, frame.link_rot)
+        if frame.box is not None:
+            self._box.position, self._box.wxyz = frame.box
+        if self._box.visible != (frame.box is not None):
+            self._box.visible = frame.box is not None
         new_plan = False
         with self._lock:
             for event in frame.events:

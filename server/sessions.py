@@ -1,10 +1,10 @@
-"""Live characters: each a `core.actor.session.Session` stepped at 30 fps by its own thread.
+"""Live characters: `core.actor.session.Session`s stepped at 30 fps by a few lane threads.
 
-    manager = SessionManager(actor, max_sessions=4, planner_workers=1)
+    manager = SessionManager(actor, max_sessions=4, planner_workers=1, lanes=2)
     live = manager.open("websocket", on_frame=send)   # raises SessionCapError when full
     live.start()                                      # frames flow from now on
     live.session.instruct("a person waves")           # commands: any thread
-    manager.close(live)                               # stops and joins the thread
+    manager.close(live)                               # stops it (waits out its step)
 
 Every live session (websocket or Viser tab) counts against one cap, and all of them share
 one planner thread pool, so a flood of instructions from one client queues behind the
@@ -58,9 +58,9 @@ class SessionStats:
 
 
 class LiveSession:
-    """One Session and the thread that steps it in real time."""
+    """One Session, stepped in real time by the manager's `Stepper` once started."""
 
-    def __init__(self, session_id: int, kind: str, session: Session,
+    def __init__(self, session_id: int, kind: str, session: Session, stepper: Stepper,
                  on_frame: Callable[[Frame], None],
                  on_error: Callable[[str], None] | None = None) -> None:
         """Args:
@@ -72,28 +72,30 @@ class LiveSession:
         self.id = session_id
         self.kind = kind
         self.session = session
+        self._stepper = stepper
         self._on_frame = on_frame
         self._on_error = on_error
+        self._started = False
         self._stop = threading.Event()
+        self._failures = 0
         self._step_s: deque[float] = deque(maxlen=FPS)
         self._sent_at: deque[float] = deque(maxlen=FPS + 1)
         self._plan_s: float | None = None
         self._frame = 0
-        self._thread = threading.Thread(target=self._run, name=f"session-{session_id}",
-                                        daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
+        """Frames flow from the next stepping round on."""
+        self._started = True
+        self._stepper.add(self)
 
     def stop(self) -> None:
-        """Stop stepping and wait for the thread (at most one step)."""
+        """Stop stepping; from any other thread, returns once no step of it is running."""
         self._stop.set()
-        if self._thread.is_alive() and threading.current_thread() is not self._thread:
-            self._thread.join()
+        self._stepper.remove(self)
 
     @property
     def running(self) -> bool:
-        return self._thread.is_alive() and not self._stop.is_set()
+        return self._started and not self._stop.is_set() and self._stepper.alive
 
     def stats(self) -> SessionStats:
         steps, sent = list(self._step_s), list(self._sent_at)
@@ -105,40 +107,37 @@ class LiveSession:
                             FRAME_PERIOD_S / step if step > 0 else 0.0, self._plan_s,
                             s.plans_made, s.instruction, s.current_flag, len(s.waypoints))
 
-    def _run(self) -> None:
-        next_at = time.monotonic()
-        failures = 0
-        while not self._stop.is_set():
-            start = time.perf_counter()
-            try:
-                frame = self.session.step()
-            except Exception as error:  # a failed plan or step: report, go on
-                log.exception("session %d: step failed", self.id)
-                failures += 1
-                self._report(f"simulation step failed: {error}")
-                if failures >= MAX_FAILURES:
-                    self._report("session stopped after repeated failures")
-                    self._stop.set()
-                    break
-                frame = None
-            else:
-                failures = 0
-                self._step_s.append(time.perf_counter() - start)
-                self._frame = frame.index
-                for event in frame.events:
-                    if event["type"] == "plan":
-                        self._plan_s = event["seconds"]
-                try:
-                    self._on_frame(frame)
-                except Exception:
-                    log.exception("session %d: frame listener failed", self.id)
-                self._sent_at.append(time.monotonic())
-            next_at += FRAME_PERIOD_S
-            delay = next_at - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            elif delay < -MAX_LAG_FRAMES * FRAME_PERIOD_S:
-                next_at = time.monotonic()
+    # Called by the stepper, in its thread.
+    def _step(self) -> None:
+        """One control step and its frame to the listener (a failure is reported)."""
+        if self._stop.is_set():
+            return
+        start = time.perf_counter()
+        try:
+            frame = self.session.step()
+        except Exception as error:
+            self._failed(error)
+            return
+        self._failures = 0
+        self._step_s.append(time.perf_counter() - start)
+        self._frame = frame.index
+        for event in frame.events:
+            if event["type"] == "plan":
+                self._plan_s = event["seconds"]
+        try:
+            self._on_frame(frame)
+        except Exception:
+            log.exception("session %d: frame listener failed", self.id)
+        self._sent_at.append(time.monotonic())
+
+    def _failed(self, error: Exception) -> None:
+        """A failed plan or step: report it and go on, or give up after MAX_FAILURES."""
+        log.error("session %d: step failed", self.id, exc_info=error)
+        self._failures += 1
+        self._report(f"simulation step failed: {error}")
+        if self._failures >= MAX_FAILURES:
+            self._report("session stopped after repeated failures")
+            self.stop()
 
     def _report(self, message: str) -> None:
         if self._on_error is not None:
@@ -148,13 +147,79 @@ class LiveSession:
                 log.exception("session %d: error listener failed", self.id)
 
 
+class Stepper:
+    """A thread that steps its live sessions one after the other at 30 fps (a lane).
+
+    The manager runs one lane per core (`lanes`): a control step is a few milliseconds of
+    XLA work that releases the GIL, so two lanes step two characters at once, while one
+    thread per session would leave the OS to interleave many threads (and the planner's)
+    with no regard for the frame clock. A vmapped step of several characters was measured
+    slower than stepping them in turn (docs/serving.md).
+    """
+
+    def __init__(self, name: str) -> None:
+        self._lock = threading.Lock()  # guards the member list
+        self._round = threading.Lock()  # held while a round runs
+        self._members: list[LiveSession] = []
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive() and not self._closed.is_set()
+
+    def add(self, live: LiveSession) -> None:
+        with self._lock:
+            if live not in self._members:
+                self._members.append(live)
+        self._wake.set()
+
+    def remove(self, live: LiveSession) -> None:
+        with self._lock:
+            if live in self._members:
+                self._members.remove(live)
+        if threading.current_thread() is not self._thread:
+            with self._round:  # wait out a round that may still be stepping it
+                pass
+
+    def close(self) -> None:
+        self._closed.set()
+        self._wake.set()
+        if threading.current_thread() is not self._thread:
+            self._thread.join()
+
+    def _run(self) -> None:
+        next_at = time.monotonic()
+        while not self._closed.is_set():
+            with self._lock:
+                members = list(self._members)
+            if not members:
+                self._wake.wait()
+                self._wake.clear()
+                next_at = time.monotonic()
+                continue
+            with self._round:
+                for live in members:
+                    live._step()
+            next_at += FRAME_PERIOD_S
+            delay = next_at - time.monotonic()
+            if delay > 0:
+                self._closed.wait(delay)
+            elif delay < -MAX_LAG_FRAMES * FRAME_PERIOD_S:
+                next_at = time.monotonic()
+
+
 class SessionManager:
     """Opens and closes live sessions under one cap, with one shared planner pool."""
 
-    def __init__(self, actor: Actor, max_sessions: int, planner_workers: int = 1) -> None:
+    def __init__(self, actor: Actor, max_sessions: int, planner_workers: int = 1,
+                 lanes: int = 2) -> None:
         self.actor = actor
         self.max_sessions = max_sessions
         self.pool = ThreadPoolExecutor(planner_workers, thread_name_prefix="planner")
+        self.lanes = [Stepper(f"session-lane-{i}") for i in range(lanes)]
         self._lock = threading.Lock()
         self._sessions: dict[int, LiveSession] = {}
         self._opening = 0  # slots taken by sessions being built
@@ -172,10 +237,12 @@ class SessionManager:
                                      "try again when one closes")
             session_id = self._next_id
             self._next_id += 1
+            lane = min(self.lanes, key=lambda stepper: sum(
+                live._stepper is stepper for live in self._sessions.values()))
             self._opening += 1  # the slot is held while the Session is built, unlocked
         try:
             session = Session(self.actor, seed=session_id, planner_pool=self.pool)
-            live = LiveSession(session_id, kind, session, on_frame, on_error)
+            live = LiveSession(session_id, kind, session, lane, on_frame, on_error)
             with self._lock:
                 self._sessions[session_id] = live
         finally:
@@ -206,4 +273,6 @@ class SessionManager:
         """Stop every session and the planner pool."""
         for live in self.live():
             self.close(live)
+        for lane in self.lanes:
+            lane.close()
         self.pool.shutdown(wait=True, cancel_futures=True)

@@ -30,6 +30,8 @@ class Settings(BaseSettings):
                               "websocket sessions and Viser tabs together")
     planner_workers: int = Field(1, ge=1, le=8, description="threads sampling plans for all "
                                  "live sessions")
+    stepping_lanes: int = Field(2, ge=1, le=16, description="threads stepping the live "
+                                "sessions at 30 fps, each its share in turn (one per core)")
     generate_queue: int = Field(4, ge=1, le=64, description="POST /generate requests running or "
                                 "waiting; more get 503")
     planner_dir: Path = Field(PLANNER_DIR, description="planner checkpoint directory")

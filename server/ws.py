@@ -56,6 +56,8 @@ def frame_message(frame: Frame) -> str:
         "root": {"pos": rounded(frame.q[:3]), "rot": rounded(frame.q[3:7])},
         "link_pos": rounded(frame.link_pos), "link_rot": rounded(frame.link_rot),
         "flag": frame.flag_index, "events": frame.events,
+        "box": None if frame.box is None else {"pos": rounded(frame.box[0]),
+                                                "rot": rounded(frame.box[1])},
     }, default=_plain)
 
 

@@ -20,7 +20,7 @@ from core.skills.checkpoint import load_tracker
 
 # Short plans and few DDIM steps: these tests check the loop, not the motion quality.
 FAST = ActorConfig(plan_frames=40, execute_frames=20, history_frames=5, lookahead_frames=5,
-                   ddim_steps=4, min_plan_frames=30)
+                   ddim_steps=4, min_plan_frames=30, push_frames=20)
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +127,46 @@ def test_background_planning_joins_at_the_elapsed_frame(actor: Actor):
     assert len(plans) >= 2
     assert [f.index for f in frames] == list(range(1, 61))
     assert all(np.all(np.isfinite(f.q)) for f in frames)
+
+
+def test_the_box_is_simulated_from_a_push_until_it_has_landed(actor: Actor):
+    """Characters are simulated without the box (a cheaper step) except after a push."""
+    session = Session(actor, seed=9)
+    session.step()
+    assert not actor.has_box(session.state) and session.step().box is None
+    session.push()
+    frames = [session.step() for _ in range(FAST.push_frames)]
+    assert all(f.box is not None for f in frames[:-1])
+    start, end = frames[0].box[0], frames[10].box[0]
+    assert np.linalg.norm(end - start) > 1.0  # thrown at ~5 m/s: > 1 m in 1/3 s
+    # The last frame hands the humanoid back to the box-free system, exactly as it is.
+    assert not actor.has_box(session.state)
+    np.testing.assert_allclose(np.asarray(session.state.q), frames[-1].q, atol=1e-6)
+    assert session.step().box is None
+
+
+def test_offline_rollouts_make_the_frames_single_steps_make(actor: Actor):
+    """`Session.advance` runs the frames up to the next replanning point as one compiled
+    rollout: the same frames, events and plans as stepping one by one."""
+    one_by_one = Session(actor, seed=6, instruction="a person walks forward")
+    single = [one_by_one.step() for _ in range(45)]
+    chunked = Session(actor, seed=6, instruction="a person walks forward")
+    frames = []
+    while len(frames) < 45:
+        frames.extend(chunked.advance(45 - len(frames)))
+    assert [f.index for f in frames] == list(range(1, 46))
+    assert [[e["type"] for e in f.events] for f in frames] == \
+        [[e["type"] for e in f.events] for f in single]
+    np.testing.assert_allclose(np.stack([f.q for f in frames]),
+                               np.stack([f.q for f in single]), atol=2e-3)
+    assert chunked.plans_made == one_by_one.plans_made >= 2
+
+
+def test_offline_rollouts_stop_at_the_frame_a_flag_is_reached(actor: Actor):
+    session = Session(actor, seed=8, instruction="a person walks forward")
+    session.step()
+    session.set_waypoints([(0.2, 0.0), (9.0, 0.0)])  # the first is within reach at once
+    frames = session.advance(20)
+    assert len(frames) == 1
+    assert [e["index"] for e in frames[0].events if e["type"] == "flag_reached"] == [0]
+    assert session.flag_index == 1

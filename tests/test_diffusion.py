@@ -192,6 +192,24 @@ def test_inpainting_conditions_the_unknown_features() -> None:
     assert error.mean() < 0.05, error.mean()
 
 
+def test_released_guides_are_held_only_at_high_noise_and_not_restored() -> None:
+    shape = (1, 4, 2)
+    release = jnp.zeros(shape, jnp.int32).at[..., 1].set(300)  # feature 1 is a guide
+    known = Inpainting(mask=jnp.ones(shape, bool), values=jnp.full(shape, 5.0), release=release)
+    zeros = jnp.zeros(shape)
+    key = jax.random.key(11)
+    held = np.asarray(known.replace_noised(SCHEDULE, zeros, jnp.array([500]), key))
+    assert np.all(held != 0.0)  # t >= 300: both features inpainted (noised)
+    released = np.asarray(known.replace_noised(SCHEDULE, zeros, jnp.array([100]), key))
+    assert np.all(released[..., 0] != 0.0) and np.all(released[..., 1] == 0.0)
+    restored = np.asarray(known.restore(zeros))
+    assert np.all(restored[..., 0] == 5.0) and np.all(restored[..., 1] == 0.0)
+    # Through a sampler: hard entries exact, guides left to the network at the end.
+    x = np.asarray(ddim_sample(SCHEDULE, arbitrary_denoiser, key, shape, num_steps=20,
+                               inpaint=known))
+    assert np.all(x[..., 0] == 5.0) and np.all(np.isfinite(x)) and np.all(x[..., 1] != 5.0)
+
+
 def test_padded_frames_stay_zero_and_do_not_change_the_rest() -> None:
     # A per-frame denoiser: valid frames must come out exactly as without padding.
     def per_frame(x_t: jax.Array, t: jax.Array, cond: None) -> jax.Array:

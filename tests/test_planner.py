@@ -26,12 +26,20 @@ from core.planner.features import (
     q_from_features,
 )
 from core.planner.model import Denoiser, DenoiserConfig, init_params
-from core.planner.planner import Planner, place_in_world
+from core.planner.planner import (
+    Planner,
+    guidance_scales,
+    inpainting_targets,
+    place_in_world,
+    waypoint_pinned_frames,
+)
 from core.planner.schedule import Schedule, ScheduleConfig
 from core.planner.train import (
     TrainConfig,
     export_checkpoint,
+    feature_weights,
     make_validation,
+    masked_mse,
     prepare_data,
     read_log,
     sequence_features,
@@ -172,6 +180,57 @@ def test_drop_cond_makes_the_output_independent_of_the_text() -> None:
     assert not np.allclose(run(tokens, token_mask, False), run(tokens, token_mask, True))
 
 
+def test_waypoint_inpainting_pins_a_straight_path_and_guides_the_heading() -> None:
+    target = np.array([3.0, 4.0], np.float32)  # 5 m away
+    known, raw, _, _, release = inpainting_targets(1, 196, 100, None, target, 50)
+    n = waypoint_pinned_frames(100)  # 25
+    assert known[0, :100, ROOT_XY].all() and not known[0, 100:].any()
+    np.testing.assert_array_equal(raw[0, :n, ROOT_XY], 0.0)
+    np.testing.assert_array_equal(raw[0, 100 - n:100, ROOT_XY], np.broadcast_to(target, (n, 2)))
+    path = raw[0, n - 1:100 - n + 1, ROOT_XY]  # from the last start frame to the first end one
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    np.testing.assert_allclose(steps, 5.0 / (100 - 2 * n + 1), rtol=1e-4)  # constant speed
+    heading = LAYOUT["heading_cos_sin"]
+    np.testing.assert_allclose(raw[0, n:100 - n, heading], np.broadcast_to([0.6, 0.8],
+                                                                          (100 - 2 * n, 2)))
+    assert (release[0, n:100 - n, heading] == 50).all()  # a guide, released at t < 50
+    assert (release[0][known[0]] != 0).sum() == 2 * (100 - 2 * n)  # the rest is hard
+    # With a history the path starts at its last frame.
+    history = np.zeros((10, 35))
+    history[:, 0] = np.linspace(0.0, 0.9, 10)
+    history[:, 2], history[:, 3] = 0.9, 1.0
+    known, raw, _, _, _ = inpainting_targets(1, 196, 100, history, target, 50)
+    assert known[0, :100, ROOT_XY].all()
+    step = np.linalg.norm(raw[0, 10, ROOT_XY] - raw[0, 9, ROOT_XY])
+    assert step == pytest.approx(np.linalg.norm(target - [0.9, 0.0]) / (100 - n - 9), rel=1e-4)
+    # Guidance leaves the path to the text-free prediction only in waypoint plans.
+    scales = guidance_scales(2, 2.5, target)
+    assert scales.shape == (2, 1, FEATURE_SIZE)
+    assert (scales[..., ROOT_XY] == 0).all() and (scales[..., heading] == 0).all()
+    assert (scales[..., 11:] == 2.5).all()
+    assert (guidance_scales(2, 2.5, None) == 2.5).all()
+
+
+def test_root_weight_emphasises_root_trajectory_errors() -> None:
+    weights = feature_weights(10.0)
+    assert weights[LAYOUT["root_xy"]].tolist() == [10.0, 10.0]
+    assert weights[LAYOUT["heading_cos_sin"]].tolist() == [10.0, 10.0]
+    assert weights.sum() == FEATURE_SIZE - 4 + 40
+    frame_mask = jnp.array([[True, True, False]])
+    target = jnp.zeros((1, 3, FEATURE_SIZE))
+    root_error = target.at[:, :, 0].set(1.0)
+    joint_error = target.at[:, :, 50].set(1.0)
+    plain = float(masked_mse(root_error, target, frame_mask))
+    # Uniform weights are the plain MSE; the padded third frame never counts.
+    assert plain == pytest.approx(1.0 / FEATURE_SIZE)
+    assert float(masked_mse(root_error, target, frame_mask, jnp.ones(FEATURE_SIZE))) == plain
+    weighted = jnp.asarray(weights)
+    assert float(masked_mse(root_error, target, frame_mask, weighted)) == pytest.approx(
+        10.0 / weights.sum())
+    assert float(masked_mse(joint_error, target, frame_mask, weighted)) == pytest.approx(
+        1.0 / weights.sum())
+
+
 def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEncoder,
                                        tmp_path: Path) -> None:
     pairs = [(library.motion(name).q[:196].astype(np.float32), caption)
@@ -182,8 +241,8 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
     state = train(config, TINY, run_dir, pairs=pairs, val_pairs=pairs[:2], encoder=encoder,
                   progress=False)
     assert state.iteration == 40
-    # Resuming continues from the saved iteration.
-    state = train(replace(config, iterations=45), TINY, run_dir, pairs=pairs,
+    # Resuming continues from the saved iteration (here with the root trajectory emphasised).
+    state = train(replace(config, iterations=45, root_weight=10.0), TINY, run_dir, pairs=pairs,
                   val_pairs=pairs[:2], encoder=encoder, progress=False)
     log = read_log(run_dir)
     assert [r["iteration"] for r in log] == list(range(1, 46))
@@ -199,7 +258,10 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
 
     out = tmp_path / "export"
     export_checkpoint(run_dir, out, curve_png=tmp_path / "curve.png")
-    assert (tmp_path / "curve.png").stat().st_size > 0 and (out / "card.md").exists()
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    card = (out / "card.md").read_text()
+    assert "--iterations 40 --run-dir" in card and "--root-weight 10 --export" in card
+    assert "1 from iteration 0, 10 from iteration 40" in card
     info = load_json(out / "config.json")
     assert info["iterations"] == 45 and info["features"]["size"] == FEATURE_SIZE
     assert np.isfinite(info["final_loss_last_100"]) and info["final_val_loss"] is not None

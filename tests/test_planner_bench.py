@@ -13,6 +13,8 @@ import pytest
 from core.eval.benchmark_tasks import (
     WAYPOINT_HALF_SIDE,
     batched_plans,
+    caption_top_k,
+    heading_alignment,
     last_free_frame,
     peak_root_speed,
     summarise,
@@ -124,6 +126,29 @@ def test_waypoint_success_at_the_final_and_the_last_free_frame() -> None:
     speed = peak_root_speed(q)
     np.testing.assert_allclose(speed[0], np.hypot(2.0, 1.0) / (frames - 1) * 30.0, rtol=1e-9)
     np.testing.assert_allclose(speed[1], np.hypot(2.0, 1.0) * 30.0, rtol=1e-9)
+
+
+def test_heading_alignment_tells_forward_sideways_and_backwards() -> None:
+    q = np.zeros((3, 20, 35))
+    q[:, :, 3] = 1.0  # all face +x
+    q[0, :, 0] = np.arange(20) * 0.04  # walks forward
+    q[1, :, 1] = np.arange(20) * 0.04  # sidesteps
+    q[2, :, 0] = -np.arange(20) * 0.04  # backs up
+    cos = heading_alignment(q, 2, 18).reshape(3, -1)
+    np.testing.assert_allclose(cos, np.array([1.0, 0.0, -1.0])[:, None] * np.ones((3, 16)),
+                               atol=1e-9)
+    q[0, 5:, 0] = q[0, 5, 0]  # standing still from frame 5: not counted
+    assert heading_alignment(q[:1], 2, 18).shape == (3,)
+
+
+def test_caption_top_k_ranks_one_caption_among_distractors() -> None:
+    rng = np.random.default_rng(0)
+    caption = np.array([1.0, 0.0, 0.0])
+    distractors = rng.normal(size=(64, 3)) * 0.1 + [0.0, 1.0, 0.0]
+    near = np.tile(caption, (10, 1)) + rng.normal(size=(10, 3)) * 0.01
+    far = np.tile([0.0, 1.0, 0.0], (10, 1))
+    assert caption_top_k(near, caption, distractors, rng) == 1.0
+    assert caption_top_k(far, caption, distractors, rng) == 0.0
 
 
 TINY = DenoiserConfig(latent=32, layers=1, heads=2, ff=64, text_tokens=16, text_latent=32,

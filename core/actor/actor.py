@@ -3,6 +3,13 @@
 One `Actor` serves every session (browser tab, websocket, `POST /generate`): the planner's
 sampler and the tracker's closed-loop step are compiled once, at start-up, and are pure
 functions of their inputs, so sessions in different threads can call them at once.
+
+Two physics systems: the humanoid alone, and the humanoid with the 2 kg box of the paper's
+perturbation. The box is a real body, and its contact pairs with every link make a control
+step about 2.5x dearer (`docs/serving.md`), so characters are simulated without it except
+for the seconds after a push: `push` moves a state into the box system with the box
+thrown, `settle` moves it back (both re-initialise the pipeline state from the generalized
+coordinates, which define it). `step` picks the compiled step by the state's size.
 """
 
 from __future__ import annotations
@@ -16,15 +23,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from core.actor.rollout import make_rollout
 from core.actor.targets import frame_at, plan_targets
 from core.character.mjcf import STANDING_ROOT_HEIGHT
 from core.character.skeleton import SKELETON
 from core.planner.planner import Planner
 from core.rotations import yaw_quat
 from core.sim.perturbation import PerturbationConfig, launch
-from core.sim.simulator import PARKED_PROJECTILE_Q, humanoid_q, init, link_frames, load_system
+from core.sim.simulator import (
+    PARKED_PROJECTILE_Q,
+    SimConfig,
+    humanoid_q,
+    humanoid_qd,
+    init,
+    link_frames,
+    load_system,
+)
 from core.skills.checkpoint import LoadedTracker
 from core.skills.tracker import TrackTarget, track
+
+BOX_LINK = SKELETON.num_links  # the box's index among the box system's bodies
 
 
 @dataclass(frozen=True)
@@ -42,6 +60,8 @@ class ActorConfig:
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset
+    push_frames: int = 60  # frames simulated with the box after a push (its flight and fall)
+    rollout_frames: int = 60  # most frames per compiled offline rollout
     solver_iterations: int | None = None  # override the tracker's physics solver iterations
 
 
@@ -53,52 +73,117 @@ class Actor:
         self.planner = planner
         self.tracker = tracker
         self.config = config
-        sim = replace(tracker.sim_config, projectile=True)
+        sim = replace(tracker.sim_config, projectile=False)
         if config.solver_iterations is not None:
             sim = replace(sim, solver_iterations=config.solver_iterations)
-        self.sim_config = sim
-        self.sys = load_system(sim)
+        self.sim_config, self.sys = sim, load_system(sim)
+        box_sim = replace(sim, projectile=True)
+        self.box_sim_config, self.box_sys = box_sim, load_system(box_sim)
         self.perturbation = PerturbationConfig()
-        self._step = jax.jit(self._step_impl)
-        self._push = jax.jit(lambda state, key: launch(sim, self.sys, state, self.perturbation,
-                                                       key))
+        self._step = jax.jit(self._step_fn(sim, self.sys))
+        self._step_box = jax.jit(self._step_fn(box_sim, self.box_sys))
+        self._push = jax.jit(self._push_impl)
+        self._settle = jax.jit(lambda state: init(sim, self.sys, humanoid_q(state),
+                                                  humanoid_qd(state)))
         self._standing = jax.jit(self._standing_impl)
+        self._rollout = jax.jit(make_rollout(self._step_fn(sim, self.sys), config.fall_frames,
+                                             config.waypoint_reach_m))
 
     @property
     def max_frames(self) -> int:
         return self.planner.config.max_frames
 
-    def _step_impl(self, state: Any, target: TrackTarget) -> tuple[Any, jax.Array, jax.Array,
-                                                                      jax.Array]:
+    @property
+    def chunk_frames(self) -> int:
+        """Frames per compiled offline rollout (`rollout`)."""
+        return self.config.rollout_frames
+
+    def _step_fn(self, sim: SimConfig, sys: Any
+                 ) -> Callable[[Any, TrackTarget], tuple[Any, jax.Array, jax.Array, jax.Array]]:
         t = self.tracker
-        state, _ = track(self.sim_config, self.sys, t.model, t.params, t.norm, state, target,
-                         None)
-        pos, rot = link_frames(state)
-        return state, humanoid_q(state), pos, rot
+
+        def step(state: Any, target: TrackTarget) -> tuple[Any, jax.Array, jax.Array,
+                                                           jax.Array]:
+            state, _ = track(sim, sys, t.model, t.params, t.norm, state, target, None)
+            pos, rot = link_frames(state)
+            return state, humanoid_q(state), pos, rot
+
+        return step
+
+    def _push_impl(self, state: Any, key: jax.Array) -> Any:
+        q, qd = humanoid_q(state), humanoid_qd(state)
+        lifted = init(self.box_sim_config, self.box_sys,
+                      jnp.concatenate([q, jnp.array(PARKED_PROJECTILE_Q)]),
+                      jnp.concatenate([qd, jnp.zeros(6)]))
+        return launch(self.box_sim_config, self.box_sys, lifted, self.perturbation, key)
 
     def _standing_impl(self, xy: jax.Array, yaw: jax.Array) -> Any:
-        human = jnp.zeros(SKELETON.q_size).at[2].set(STANDING_ROOT_HEIGHT)
-        human = human.at[:2].set(xy).at[3:7].set(yaw_quat(yaw))
-        q = jnp.concatenate([human, jnp.array(PARKED_PROJECTILE_Q)])
-        return init(self.sim_config, self.sys, q, jnp.zeros(self.sys.qd_size()))
+        q = jnp.zeros(SKELETON.q_size).at[2].set(STANDING_ROOT_HEIGHT)
+        q = q.at[:2].set(xy).at[3:7].set(yaw_quat(yaw))
+        return init(self.sim_config, self.sys, q, jnp.zeros(SKELETON.qd_size))
+
+    @staticmethod
+    def has_box(state: Any) -> bool:
+        """Whether `state` is of the box system (after a push, before `settle`)."""
+        return state.q.shape[-1] > SKELETON.q_size
+
+    @staticmethod
+    def box_pose(state: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """The box's position (3,) [m] and rotation (4,) wxyz, None without the box."""
+        if not Actor.has_box(state):
+            return None
+        return np.asarray(state.x.pos[BOX_LINK]), np.asarray(state.x.rot[BOX_LINK])
 
     def step(self, state: Any, target: TrackTarget) -> tuple[Any, np.ndarray, np.ndarray,
                                                               np.ndarray]:
         """One closed-loop control step; returns (state, q (35,), link pos (13, 3) [m],
         link rot (13, 4) wxyz) with the arrays on the host."""
-        state, q, pos, rot = self._step(state, target)
+        step = self._step_box if self.has_box(state) else self._step
+        state, q, pos, rot = step(state, target)
         return state, np.asarray(q), np.asarray(pos), np.asarray(rot)
+
+    def rollout(self, state: Any, targets: TrackTarget, fallen: int,
+                flag_xy: np.ndarray | None) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+        """Up to len(targets) <= `chunk_frames` control steps in one compiled call
+        (`core.actor.rollout`), stopping after the first frame that is non-finite, ends a
+        fall (`fallen` fallen frames before it) or reaches flag_xy (2,) [m]. Without the box.
+
+        targets: time-major TrackTarget (n, ...). Returns (state after the last stepped
+        frame, q (m, 35), link pos (m, 13, 3), link rot (m, 13, 4)) for the m <= n frames
+        stepped, on the host.
+        """
+        count = len(targets.joints)
+        if not 0 < count <= self.chunk_frames:
+            raise ValueError(f"1 to {self.chunk_frames} frames per rollout, not {count}")
+        if self.has_box(state):
+            raise ValueError("rollouts simulate without the box: settle the state first")
+        padded = jax.tree.map(
+            lambda x: np.concatenate([x, np.repeat(x[-1:], self.chunk_frames - count, 0)]),
+            targets)
+        flag = np.zeros(2, np.float32) if flag_xy is None else np.asarray(flag_xy, np.float32)
+        chunk = self._rollout(state, padded, np.int32(count), np.int32(fallen), flag,
+                              np.bool_(flag_xy is not None))
+        stepped = int(chunk.stepped)
+        return (chunk.state, np.asarray(chunk.q)[:stepped], np.asarray(chunk.link_pos)[:stepped],
+                np.asarray(chunk.link_rot)[:stepped])
 
     def standing(self, xy: Iterable[float] = (0.0, 0.0), yaw: float = 0.0) -> Any:
         """A standing, resting character at ground point xy [m] facing yaw [rad]."""
         return self._standing(jnp.asarray(tuple(xy), jnp.float32), jnp.float32(yaw))
 
     def push(self, state: Any, key: jax.Array) -> Any:
-        """The state with the 2 kg box thrown at the pelvis (the paper's perturbation)."""
+        """The state, in the box system, with the 2 kg box thrown at the pelvis (the paper's
+        perturbation); a box already flying is thrown anew."""
         return self._push(state, key)
 
-    def warm_up(self, report: Callable[[str, float], None] | None = None) -> dict[str, float]:
-        """Compile everything a session uses; returns seconds per part (and reports each)."""
+    def settle(self, state: Any) -> Any:
+        """The state without the box (the humanoid exactly as it is)."""
+        return self._settle(state) if self.has_box(state) else state
+
+    def warm_up(self, report: Callable[[str, float], None] | None = None,
+                offline: bool = True) -> dict[str, float]:
+        """Compile everything a session uses and (`offline`) the compiled rollout of
+        `generate`; returns seconds per part (and reports each)."""
         seconds: dict[str, float] = {}
 
         def timed(name: str, fn: Callable[[], Any]) -> None:
@@ -117,5 +202,11 @@ class Actor:
         target = frame_at(plan_targets(np.repeat(q, 2, axis=0)), 1)
         timed("tracker", lambda: self.step(state, target)[1])
         timed("push", lambda: self.push(state, jax.random.PRNGKey(0)).q)
+        pushed = self.push(state, jax.random.PRNGKey(0))
+        timed("tracker with box", lambda: self.step(pushed, target)[1])
+        timed("settle", lambda: self.settle(pushed).q)
+        if offline:
+            targets = plan_targets(np.repeat(q, self.chunk_frames, axis=0))
+            timed("rollout", lambda: self.rollout(state, targets, 0, None)[1])
         timed("standing", lambda: self.standing((1.0, 2.0), 0.5).q)
         return seconds

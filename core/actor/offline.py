@@ -1,7 +1,8 @@
 """Generate a whole simulated motion at once (what `POST /generate` returns).
 
 The same `Session` loop as the live stream, with plans sampled synchronously (no planner
-thread), as fast as the CPU allows.
+thread) and the frames between two replanning points run as one compiled rollout
+(`Session.advance`), as fast as the CPU allows.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from core.actor.actor import Actor
-from core.actor.session import Session
+from core.actor.session import PlanResult, Session
 
 
 @dataclass
@@ -35,26 +36,27 @@ def generate(actor: Actor, instruction: str, seconds: float,
              waypoints: list[tuple[float, float]] | None = None, seed: int = 0) -> Rollout:
     """Simulate `seconds` of the instruction (and flags, in order) from standing at the origin."""
     start = time.perf_counter()
-    session = Session(actor, seed=seed, instruction=instruction)
+    plans: list[dict[str, Any]] = []
+
+    def record(plan: PlanResult) -> None:
+        plans.append({"start_frame": plan.requested_at, "q": plan.q,
+                      "history_frames": plan.history_frames, "seconds": plan.seconds})
+
+    session = Session(actor, seed=seed, instruction=instruction, on_plan=record)
     if waypoints:
         session.set_waypoints(list(waypoints))
     frames = [(session.q, session.pos, session.rot)]
     reached: list[int | None] = [None] * len(waypoints or [])
     events: list[dict[str, Any]] = []
-    plans: list[dict[str, Any]] = []
-    plan_seconds = 0.0
-    for _ in range(round(seconds * 30)):
-        frame = session.step()
-        frames.append((frame.q, frame.link_pos, frame.link_rot))
-        for event in frame.events:
-            events.append(event)
-            if event["type"] == "flag_reached":
-                reached[event["index"]] = event["frame"]
-            if event["type"] == "plan":
-                plan_seconds += event["seconds"]
-                plans.append({"start_frame": event["frame"], "q": session.plan.q,
-                              "history_frames": session.plan.history_frames,
-                              "seconds": event["seconds"]})
+    total_frames = round(seconds * 30)
+    while len(frames) <= total_frames:
+        for frame in session.advance(total_frames + 1 - len(frames)):
+            frames.append((frame.q, frame.link_pos, frame.link_rot))
+            for event in frame.events:
+                events.append(event)
+                if event["type"] == "flag_reached":
+                    reached[event["index"]] = event["frame"]
+    plan_seconds = sum(plan["seconds"] for plan in plans)
     q, pos, rot = (np.stack(x) for x in zip(*frames, strict=True))
     total = time.perf_counter() - start
     return Rollout(q, pos, rot, plans, reached, events,

@@ -29,6 +29,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -71,14 +72,18 @@ class Frame:
     link_rot: np.ndarray  # (13, 4) wxyz
     flag_index: int | None  # the flag being headed for, None without flags / all reached
     events: list[dict[str, Any]] = field(default_factory=list)
+    box: tuple[np.ndarray, np.ndarray] | None = None  # thrown box pos (3,) [m], rot (4,) wxyz
 
 
 class Session:
     """A character's simulation state, its plans and its pending commands."""
 
     def __init__(self, actor: Actor, seed: int = 0, instruction: str = DEFAULT_INSTRUCTION,
-                 planner_pool: ThreadPoolExecutor | None = None) -> None:
+                 planner_pool: ThreadPoolExecutor | None = None,
+                 on_plan: Callable[[PlanResult], None] | None = None) -> None:
+        """on_plan: called (in the stepping thread) with every plan as it takes over."""
         self.actor = actor
+        self._on_plan = on_plan
         self.config = actor.config
         self._pool = planner_pool
         self._lock = threading.Lock()
@@ -118,13 +123,24 @@ class Session:
     # Stepping: one thread only.
     def step(self) -> Frame:
         """Advance one control step (1/30 s) and return the new frame."""
+        target = self.begin_step()
+        return self.end_step(target, *self.actor.step(self.state, target))
+
+    def begin_step(self) -> TrackTarget:
+        """The first half of `step`: apply commands, join plans and return the target of
+        this control step. The caller steps the physics from `self.state` (alone, or batched
+        with other sessions' states: `Actor.step_many`) and passes the result to `end_step`."""
         self._apply_commands()
         self._join_plan()
         if self._wants_next_plan():
             self._request_plan("continue")
             self._join_plan()
-        target = self._next_target()
-        state, q, pos, rot = self.actor.step(self.state, target)
+        return self._next_target()
+
+    def end_step(self, target: TrackTarget, state: Any, q: np.ndarray, pos: np.ndarray,
+                 rot: np.ndarray) -> Frame:
+        """The second half of `step`: take the stepped physics state (with its q (35,),
+        link pos (13, 3) and rot (13, 4) on the host), check it and return the frame."""
         self.frame_index += 1
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(pos))):
             self._event("reset", reason="non-finite simulation state")
@@ -136,9 +152,42 @@ class Session:
             self.history.append(q)
             self._check_fall(target)
             self._check_flag()
+        box = self.actor.box_pose(self.state)
+        if box is not None:
+            self._box_frames -= 1
+            if self._box_frames <= 0:  # the box has landed: simulate without it again
+                self.state = self.actor.settle(self.state)
         events, self._events = self._events, []
         return Frame(self.frame_index, self.frame_index / 30.0, self.q, self.pos, self.rot,
-                     self.current_flag, events)
+                     self.current_flag, events, box)
+
+    def advance(self, max_frames: int) -> list[Frame]:
+        """Offline stepping (`core.actor.offline`): up to `max_frames` control steps, the
+        frames up to the next replanning point run as one compiled rollout
+        (`Actor.rollout`). The frames are the ones `step` would have made one by one.
+
+        For a session without a planner pool, whose commands were all given before the call.
+        """
+        target = self.begin_step()
+        if self.plan is None or max_frames <= 1 or self.actor.has_box(self.state):
+            return [self.end_step(target, *self.actor.step(self.state, target))]
+        first = self._cursor  # the plan frame `target` is
+        c = self.config
+        switch_at = min(self.plan.history_frames - 1 + c.execute_frames, len(self.plan.q) - 1)
+        count = min(max(switch_at - first, 0) + 1, max_frames, self.actor.chunk_frames)
+        rows = np.minimum(np.arange(first, first + count), len(self.plan.q) - 1)
+        targets = jax.tree.map(lambda x: x[rows], self.plan.targets)
+        flag = self.current_flag
+        state, q, pos, rot = self.actor.rollout(
+            self.state, targets, self._fallen_frames,
+            None if flag is None else self.waypoints[flag])
+        self._cursor = int(rows[len(q) - 1])
+        frames = []
+        for i in range(len(q)):
+            frames.append(self.end_step(frame_at(targets, i), state, q[i], pos[i], rot[i]))
+            if any(e["type"] in ("fell", "reset") for e in frames[-1].events):
+                break  # the character was reset: later frames (none, normally) are void
+        return frames
 
     @property
     def current_flag(self) -> int | None:
@@ -157,6 +206,7 @@ class Session:
             elif kind == "push":
                 self._key, key = jax.random.split(self._key)
                 self.state = self.actor.push(self.state, key)
+                self._box_frames = self.config.push_frames
                 self._event("push")
             elif kind == "reset":
                 self._reset_to(np.zeros(2), 0.0)
@@ -169,7 +219,7 @@ class Session:
         self.q = q
         self.pos, self.rot = (np.asarray(x) for x in link_frames(self.state))
         self.history: deque[np.ndarray] = deque([q], maxlen=self.config.history_frames)
-        self.plan, self._fallen_frames = None, 0
+        self.plan, self._fallen_frames, self._box_frames = None, 0, 0
         self._hold = frame_at(plan_targets(np.stack([q, q])), 1)
 
     # Planning.
@@ -223,6 +273,8 @@ class Session:
         cursor = result.history_frames - 1 + (self.frame_index - result.requested_at)
         self.plan, self._cursor = result, min(cursor, len(result.q) - 1)
         self.plans_made += 1
+        if self._on_plan is not None:
+            self._on_plan(result)
         self._event("plan", seconds=round(result.seconds, 4), frames=len(result.q),
                     instruction=self.instruction, flag=result.flag_index)
 

@@ -21,14 +21,24 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
 from tqdm import tqdm
 
 from core.data.retarget import FPS
-from core.eval.metrics import Interval, diversity, fid, interval, multimodal_distance, r_precision
+from core.eval.metrics import (
+    Interval,
+    diversity,
+    fid,
+    interval,
+    multimodal_distance,
+    pairwise_distances,
+    r_precision,
+)
 from core.planner.planner import Planner, waypoint_pinned_frames
+from core.rotations import heading_angle
 
 WAYPOINT_TEXT = "a person walks forward"
 WAYPOINT_HALF_SIDE = 3.0  # [m] targets lie in [-3, 3]^2 around the start: a 6 m x 6 m square
@@ -39,11 +49,12 @@ SCORE_NAMES = ("top1", "top2", "top3", "fid", "mm_dist", "diversity")
 def batched_plans(planner: Planner, texts: Sequence[str], lengths: Sequence[int],
                   key: jax.Array, *, batch: int, ddim_steps: int, guidance: float,
                   waypoints: np.ndarray | None = None, desc: str = "plan",
-                  progress: bool = True) -> list[np.ndarray]:
+                  progress: bool = True, **plan_options: Any) -> list[np.ndarray]:
     """Plans q (lengths[i], 35) for every texts[i], in the canonical frame.
 
     Batch j of `batch` consecutive texts is planned with key fold_in(key, j); waypoints
-    (N, 2) [m], if given, are each text's target. A tqdm bar counts texts.
+    (N, 2) [m], if given, are each text's target; plan_options go to `Planner.plan`. A
+    tqdm bar counts texts.
     """
     count = len(texts)
     if len(lengths) != count or (waypoints is not None and len(waypoints) != count):
@@ -56,7 +67,8 @@ def batched_plans(planner: Planner, texts: Sequence[str], lengths: Sequence[int]
             plan = planner.plan([texts[i] for i in rows], [int(lengths[i]) for i in rows],
                                 jax.random.fold_in(key, j), ddim_steps=ddim_steps,
                                 guidance=guidance,
-                                waypoint=None if waypoints is None else waypoints[rows])
+                                waypoint=None if waypoints is None else waypoints[rows],
+                                **plan_options)
             real = min(batch, count - start)
             out.extend(np.asarray(plan.q[r, :lengths[start + r]]) for r in range(real))
             bar.update(real)
@@ -102,6 +114,33 @@ def peak_root_speed(q: np.ndarray, fps: float = FPS) -> np.ndarray:
     """Per plan q (N, T, 35), T >= 2: the largest planar root speed between frames [m/s]."""
     step = np.linalg.norm(np.diff(q[:, :, :2], axis=1), axis=-1)
     return step.max(axis=1) * fps
+
+
+def heading_alignment(q: np.ndarray, first: int, last: int) -> np.ndarray:
+    """Per plan q (N, T, 35): cos of the angle between the root's direction of travel and
+    its facing (heading), per frame in [first, last) where it moves (> 1 mm per frame).
+    1 walks forward, 0 sideways, -1 backwards. Returns the values of all plans, flat."""
+    step = np.diff(q[:, first:last + 1, :2], axis=1)
+    yaw = np.asarray(heading_angle(q[:, first:last, 3:7]))
+    facing = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    length = np.linalg.norm(step, axis=-1)
+    moving = length > 1e-3
+    return ((step * facing).sum(-1)[moving] / length[moving]).ravel()
+
+
+def caption_top_k(motion_emb: np.ndarray, caption_emb: np.ndarray,
+                  distractor_emb: np.ndarray, rng: np.random.Generator, k: int = 3,
+                  pool: int = 32) -> float:
+    """R-precision of motions that share one caption: the fraction of motions (N, D) for
+    which the caption (D,) ranks in the top k against `pool - 1` distractor captions drawn
+    per motion from distractor_emb (M, D), M >= pool - 1 (captions other than this one)."""
+    hits = 0
+    for i in range(len(motion_emb)):
+        others = distractor_emb[rng.choice(len(distractor_emb), pool - 1, replace=False)]
+        dist = pairwise_distances(motion_emb[i:i + 1], np.concatenate([caption_emb[None],
+                                                                       others]))[0]
+        hits += int((dist[1:] < dist[0]).sum()) < k
+    return hits / len(motion_emb)
 
 
 def plan_seconds(planner: Planner, ddim_steps: int, num_frames: int, guidance: float,

@@ -15,7 +15,7 @@ import numpy as np
 from scipy import linalg
 
 
-def _pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distances (N, M) between rows of a (N, D) and b (M, D), in float64."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
@@ -37,7 +37,7 @@ def r_precision(text_emb: np.ndarray, motion_emb: np.ndarray, rng: np.random.Gen
         others = rng.choice(count - 1, pool - 1, replace=False)
         others = others + (others >= i)  # skip i itself
         candidates = np.concatenate([[i], others])
-        dist = _pairwise_distances(motion_emb[i:i + 1], text_emb[candidates])[0]
+        dist = pairwise_distances(motion_emb[i:i + 1], text_emb[candidates])[0]
         # Rank of the true caption: how many others are strictly closer (ties favour it).
         rank = int((dist[1:] < dist[0]).sum())
         for k in top_k:

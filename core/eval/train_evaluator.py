@@ -26,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import serialization
-from tqdm import tqdm
 
 from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.data.library import default_cache_dir
@@ -42,7 +41,7 @@ from core.planner.train import (
     prepare_data,
     read_log,
     run_feature_stats,
-    save_run,
+    run_loop,
 )
 from core.text.encoder import TextEncoder
 
@@ -151,33 +150,21 @@ def train(config: EvalTrainConfig, model_config: EvaluatorConfig, run_dir: Path,
     run_info = {"train": asdict(config), "model": json.loads(model_config.to_json()),
                 "data_hash": data_hash, "train_pairs": len(pairs),
                 "params_count": count_params(params)}
-    log_path = run_dir / "log.jsonl"
-    bar = tqdm(total=config.iterations, initial=state.iteration, disable=not progress,
-               desc="evaluator", dynamic_ncols=True)
-    params, ema, opt_state, key = state.params, state.ema, state.opt_state, state.key
-    iteration = state.iteration
-    while iteration < config.iterations:
-        key, step_key = jax.random.split(key)
-        start = time.perf_counter()
+
+    def step(params, ema, opt_state, iteration, key):
         params, ema, opt_state, loss, accuracy, grad_norm = update(
-            params, ema, opt_state, iteration, data, step_key)
-        record = {"iteration": iteration + 1, "loss": float(loss), "top1": float(accuracy),
-                  "grad_norm": float(grad_norm), "seconds": time.perf_counter() - start,
-                  "time": time.time()}
-        iteration += 1
-        if val is not None and (iteration % config.val_every == 0
-                                or iteration == config.iterations):
-            val_loss, val_top1 = val(ema)
-            record |= {"val_loss": float(val_loss), "val_top1": float(val_top1)}
-        with log_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        bar.set_postfix(loss=f"{record['loss']:.3f}", **(
-            {"val_top1": f"{record['val_top1']:.3f}"} if "val_top1" in record else {}))
-        bar.update(1)
-        if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
-            save_run(run_dir, TrainState(params, ema, opt_state, iteration, key), run_info)
-    bar.close()
-    return TrainState(params, ema, opt_state, iteration, key)
+            params, ema, opt_state, iteration, data, key)
+        return params, ema, opt_state, {"loss": float(loss), "top1": float(accuracy),
+                                        "grad_norm": float(grad_norm)}
+
+    def validate(ema):
+        val_loss, val_top1 = val(ema)
+        return {"val_loss": float(val_loss), "val_top1": float(val_top1)}
+
+    return run_loop(step, state, config.iterations, run_dir, run_info,
+                    checkpoint_every=config.checkpoint_every, val_every=config.val_every,
+                    validate=None if val is None else validate, desc="evaluator",
+                    shown=("loss", "val_top1"), progress=progress)
 
 
 def retrieval(evaluator: Evaluator, pairs: Pairs, seed: int = 0) -> dict[str, float]:

@@ -13,7 +13,9 @@ Conditioning by inpainting (`core.planner.sampling.Inpainting`, Diffuser-style):
   plan comes back in that canonical frame and `Plan.frame` maps it back;
 - waypoint (x, y) [m] in the canonical frame: the root x, y (features 0:2) of the last 25%
   of the frames is the target and, without a history, that of the first 25% the start (0, 0),
-  as in the paper (REFERENCE.md); only the root is inpainted, the body follows.
+  as in the paper (REFERENCE.md); in between, the root x, y follows the straight line from
+  the start (or the history's last frame) to the target at constant speed, and the heading
+  is guided to face along it; the body follows the instruction (`inpainting_targets`).
 Known entries are restored exactly at the end, in raw feature units, so the waypoint frames'
 root x, y equal the target and the history frames equal the history.
 """
@@ -36,6 +38,7 @@ from core.checkpoint import load_json, load_tensors
 from core.planner.features import (
     FEATURE_SIZE,
     FEATURES_VERSION,
+    HEADING,
     ROOT_XY,
     CanonicalFrame,
     FeatureStats,
@@ -52,6 +55,12 @@ from core.text.encoder import TextEncoder
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "planner"
 # Fraction of the frames pinned to the start / the target by waypoint inpainting (paper).
 WAYPOINT_FRACTION = 0.25
+# Waypoint plans guide the heading along the path while the training step t >= this
+# fraction of the schedule, then leave it to the network (`inpainting_targets`).
+HEADING_GUIDE_RELEASE = 0.05
+# Classifier-free guidance scale of the root x, y and heading in waypoint plans
+# (`guidance_scales`): 0, the text-free prediction.
+WAYPOINT_PATH_GUIDANCE = 0.0
 
 
 def encode_texts(encoder: TextEncoder, texts: Sequence[str],
@@ -132,14 +141,19 @@ class Planner:
 
     def plan(self, texts: str | Sequence[str], num_frames: int | Sequence[int], key: jax.Array,
              *, ddim_steps: int = 50, guidance: float = 2.5, history: np.ndarray | None = None,
-             waypoint: np.ndarray | Sequence[float] | None = None) -> Plan:
+             waypoint: np.ndarray | Sequence[float] | None = None,
+             heading_guide: float = HEADING_GUIDE_RELEASE, waypoint_path: bool = True) -> Plan:
         """Sample plans of `num_frames` frames (1..max_frames) for one text or a list (B).
 
         num_frames: one length, or for a list of texts one per text (B,): each row is then
         sampled with its own frame mask and q comes back padded to the longest, row i valid
         for its first num_frames[i] frames (the rest is the sampler's padding, meaningless).
         history: (k, 35) or (B, k, 35) q in any frame, 1 <= k < num_frames; waypoint: (2,) or
-        (B, 2) [m] in the canonical frame (that of the history's first frame, if any).
+        (B, 2) [m] in the canonical frame (that of the history's first frame, if any);
+        heading_guide: with a waypoint, the fraction of the schedule (0: none) during which
+        the heading is guided to face along the path to it (`inpainting_targets`);
+        waypoint_path: False inpaints only the paper's start and end frames (an ablation:
+        our planner then jumps onto the end frames, docs/planner.md).
         Returns a Plan with q (num_frames, 35), or (B, max(num_frames), 35) for a list of texts.
         """
         single = isinstance(texts, str)
@@ -153,12 +167,16 @@ class Planner:
         if lengths.min() < 1 or lengths.max() > frames:
             raise ValueError(f"num_frames must be in [1, {frames}], got {num_frames}")
         tokens, token_mask = encode_texts(self.encoder, texts, self.config.text_tokens)
-        known, raw, frame, hist = inpainting_targets(batch, frames, lengths, history, waypoint)
+        known, raw, frame, hist, release = inpainting_targets(
+            batch, frames, lengths, history, waypoint,
+            round(heading_guide * self.schedule.num_steps), waypoint_path)
         frame_mask = np.arange(frames)[None] < lengths[:, None]
         q, features = _sample(self.model, self.schedule, self.params, self.stats.mean,
                               self.stats.std, jnp.asarray(tokens), jnp.asarray(token_mask),
                               jnp.asarray(frame_mask), jnp.asarray(known), jnp.asarray(raw),
-                              key, jnp.float32(guidance), num_steps=ddim_steps)
+                              jnp.asarray(release), key,
+                              jnp.asarray(guidance_scales(batch, guidance, waypoint)),
+                              num_steps=ddim_steps)
         q = np.asarray(q)[:, :lengths.max()]
         features = np.asarray(features)[:, :lengths.max()]
         if hist is not None:
@@ -175,6 +193,23 @@ class Planner:
         return Plan(q, features, frame, hist)
 
 
+def guidance_scales(batch: int, guidance: float, waypoint: Any) -> np.ndarray:
+    """(B, 1, F) classifier-free guidance scale per feature: `guidance` everywhere, except
+    that with a waypoint the root x, y and heading take the text-free prediction (scale 0).
+
+    Why: the text branch has learnt where its motion goes in the canonical frame ("walks
+    forward" heads for +x) and guidance amplifies that pull against the inpainted path: at
+    t = 19 the text-free prediction of the root follows it to 0.06 m, the text one is
+    0.9 m off, the guided one 2.1 m (measured on a path to (0, 3) m). Body features are
+    heading-relative, so the instruction still sets how the body moves along the path.
+    """
+    scales = np.full((batch, 1, FEATURE_SIZE), guidance, np.float32)
+    if waypoint is not None:
+        scales[..., ROOT_XY] = WAYPOINT_PATH_GUIDANCE
+        scales[..., HEADING] = WAYPOINT_PATH_GUIDANCE
+    return scales
+
+
 def waypoint_pinned_frames(num_frames: int) -> int:
     """Frames of a plan of `num_frames` whose root x, y waypoint inpainting pins, at the end
     to the target (and, without a history, as many at the start to the origin)."""
@@ -183,14 +218,28 @@ def waypoint_pinned_frames(num_frames: int) -> int:
 
 def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
                        history: np.ndarray | None,
-                       waypoint: np.ndarray | Sequence[float] | None):
+                       waypoint: np.ndarray | Sequence[float] | None, heading_release: int = 0,
+                       path: bool = True):
     """What `Planner.plan` inpaints for plans of num_frames (one, or (B,) one per row):
     known (B, T, F) bool, their raw feature values (B, T, F), the canonical frame (batched
-    when there is a history, else the identity) and the history (B, k, 35) float64 as given
-    (or None). See the module docstring."""
+    when there is a history, else the identity), the history (B, k, 35) float64 as given
+    (or None) and release (B, T, F) int32, 0 on the hard entries (`Inpainting.release`).
+
+    With a waypoint (and `path`), the root x, y of the frames between the start (the origin,
+    or the history's last frame) and the pinned target frames is pinned too, on the straight line
+    at constant speed, and (heading_release > 0) their heading is guided to face along it
+    until step heading_release. Why the path: the paper's start and end keyframes alone are
+    too sparse a signal for our planner. It largely ignores noisy root entries (their std
+    is 1.8 m, so even at t = 50 the noise is 0.3 m) and its text branch has learnt where a
+    motion goes ("walks forward" heads for +x), so plans stayed on their own course and
+    jumped onto the pinned frames: 0 of 200 within 0.5 m one frame before them, median
+    peak root speed 94 m/s (docs/planner.md; GMD, Karunratanakul et al. 2023, reports the
+    same of sparse root keyframes). With the path the plan walks to the target.
+    """
     lengths = np.broadcast_to(np.asarray(num_frames, int), (batch,))
     known = np.zeros((batch, frames, FEATURE_SIZE), bool)
     raw = np.zeros((batch, frames, FEATURE_SIZE), np.float32)
+    release = np.zeros((batch, frames, FEATURE_SIZE), np.int32)
     frame, hist = CanonicalFrame.identity(), None
     if history is not None:
         hist = np.broadcast_to(np.asarray(history, np.float64), (batch, *np.shape(history)[-2:]))
@@ -211,15 +260,29 @@ def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
             if history is None:  # the start; with a history, the history is the start
                 known[row, :n, ROOT_XY] = True
                 raw[row, :n, ROOT_XY] = 0.0
-            known[row, length - n:length, ROOT_XY] = True
-            raw[row, length - n:length, ROOT_XY] = target[row]
-    return known, raw, frame, hist
+                first, start = n, np.zeros(2, np.float32)
+            else:
+                first, start = hist.shape[1], raw[row, hist.shape[1] - 1, ROOT_XY]
+            end = length - n
+            known[row, end:length, ROOT_XY] = True
+            raw[row, end:length, ROOT_XY] = target[row]
+            if path and end > first:
+                fraction = (np.arange(first, end) - (first - 1)) / (end - (first - 1))
+                offset = target[row] - start
+                known[row, first:end, ROOT_XY] = True
+                raw[row, first:end, ROOT_XY] = start + fraction[:, None] * offset
+                distance = float(np.linalg.norm(offset))
+                if heading_release > 0 and distance > 1e-3:
+                    known[row, first:end, HEADING] = True
+                    raw[row, first:end, HEADING] = offset / distance
+                    release[row, first:end, HEADING] = heading_release
+    return known, raw, frame, hist, release
 
 
 @partial(jax.jit, static_argnames=("model", "num_steps"))
 def _sample(model: Denoiser, schedule: Schedule, params: Any, mean: jax.Array, std: jax.Array,
             tokens: jax.Array, token_mask: jax.Array, frame_mask: jax.Array, known: jax.Array,
-            raw: jax.Array, key: jax.Array, guidance: jax.Array,
+            raw: jax.Array, release: jax.Array, key: jax.Array, guidance: jax.Array,
             num_steps: int) -> tuple[jax.Array, jax.Array]:
     """Guided DDIM sampling; returns q (B, T, 35) and raw features (B, T, F), padded to T.
 
@@ -238,9 +301,9 @@ def _sample(model: Denoiser, schedule: Schedule, params: Any, mean: jax.Array, s
             text, null)
         return model.apply(params, x_t, t, context, mask, method=Denoiser.denoise)
 
-    inpaint = Inpainting(known, (raw - mean) / std)
+    inpaint = Inpainting(known, (raw - mean) / std, release)
     guided = classifier_free_guidance(x0_fn, guidance)
     x = ddim_sample(schedule, guided, key, known.shape, (text, null, frame_mask),
                     num_steps=num_steps, frame_mask=frame_mask, inpaint=inpaint)
-    features = jnp.where(known, raw, x * std + mean)
+    features = jnp.where(jnp.logical_and(known, release <= 0), raw, x * std + mean)
     return q_from_features(features), features

@@ -78,26 +78,38 @@ class Inpainting:
 
     mask: bool, broadcastable to the sample (B, T, D), e.g. (B, T, D) or (T, D);
     values: (B, T, D); entries outside the mask are never read (NaN there is harmless).
+    release: int, broadcastable like mask, or None (every entry hard). An entry with
+    release r > 0 is a guide, not a constraint: it is inpainted only at steps t >= r, left
+    to the network below, and not restored at the end. Entries with release 0 are hard.
     """
 
     mask: jax.Array
     values: jax.Array
+    release: jax.Array | None = None
+
+    def _active(self, t: jax.Array) -> jax.Array:
+        if self.release is None:
+            return self.mask
+        return jnp.logical_and(self.mask, t[:, None, None] >= self.release)
 
     def replace_noised(
         self, schedule: Schedule, x_t: jax.Array, t: jax.Array, key: jax.Array
     ) -> jax.Array:
-        """x_t with its known entries replaced by the known values noised to step t.
+        """x_t with its known entries (those still held at step t) replaced by the known
+        values noised to step t.
 
         The replacement of Diffuser (Janner et al. 2022) and RePaint (Lugmayr et al. 2022,
         eq. 8, without resampling): the network sees known entries at the noise level it
         was trained for. x_t (B, T, D), t (B,). Fresh noise at every step, as in RePaint.
         """
         noised = schedule.q_sample(self.values, t, jax.random.normal(key, x_t.shape, x_t.dtype))
-        return jnp.where(self.mask, noised, x_t)
+        return jnp.where(self._active(t), noised, x_t)
 
     def restore(self, x: jax.Array) -> jax.Array:
-        """x with its known entries set to the known values exactly, (B, T, D)."""
-        return jnp.where(self.mask, self.values, x)
+        """x with its hard known entries set to the known values exactly, (B, T, D)."""
+        hard = self.mask if self.release is None else jnp.logical_and(self.mask,
+                                                                     self.release <= 0)
+        return jnp.where(hard, self.values, x)
 
 
 def classifier_free_guidance(x0_fn: DroppableX0Fn, scale: float | jax.Array) -> X0Fn:

@@ -23,7 +23,7 @@ import argparse
 import hashlib
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -67,6 +67,7 @@ class TrainConfig:
     warmup: int = 200  # linear learning-rate warm-up [iterations]
     grad_clip: float = 1.0  # global-norm clipping
     cond_drop: float = 0.1  # fraction of samples trained without text (paper: ~10%)
+    root_weight: float = 1.0  # loss weight of the root x, y and heading features (see loss)
     ema_decay: float = 0.999  # EMA of the weights; ramped up as (1 + n) / (10 + n) early on
     std_floor: float = 1e-2  # lower bound on a feature's std for normalisation
     val_pairs: int = 64  # held-out (test split) pairs for the periodic validation loss
@@ -146,20 +147,39 @@ def prepare_data(pairs: Sequence[tuple[np.ndarray, str]], stats: FeatureStats,
                        jnp.asarray(tokens), jnp.asarray(mask))
 
 
-def masked_mse(prediction: jax.Array, target: jax.Array, frame_mask: jax.Array) -> jax.Array:
-    """Mean squared error over valid frames (B, T) and all features of (B, T, F) arrays.
+def feature_weights(root_weight: float) -> np.ndarray:
+    """(F,) loss weight per feature: `root_weight` on root x, y and heading, 1 elsewhere.
 
-    Padded entries are selected away with `where` (NaN there cannot leak) and the count is
-    floored at 1, so an all-padding batch gives 0, not NaN.
+    The root trajectory is 4 of 99 features, so an unweighted MSE lets the denoiser be
+    sloppy exactly where waypoints are inpainted: plans then jump to pinned root values
+    instead of walking there. Emphasising these features is the remedy GMD (Karunratanakul
+    et al., ICCV 2023) found for diffusion models that ignore sparse root keyframes.
     """
-    error = jnp.where(frame_mask[..., None], (prediction - target) ** 2, 0.0)
-    count = jnp.maximum(frame_mask.sum() * prediction.shape[-1], 1)
+    weights = np.ones(FEATURE_SIZE, np.float32)
+    weights[LAYOUT["root_xy"]] = root_weight
+    weights[LAYOUT["heading_cos_sin"]] = root_weight
+    return weights
+
+
+def masked_mse(prediction: jax.Array, target: jax.Array, frame_mask: jax.Array,
+               weights: jax.Array | None = None) -> jax.Array:
+    """Weighted mean squared error over valid frames (B, T) of (B, T, F) arrays.
+
+    weights: (F,) per-feature weights (None: all 1); the mean is over the weight mass, so a
+    uniform weight of 1 is the plain MSE. Padded entries are selected away with `where`
+    (NaN there cannot leak) and the count is floored, so an all-padding batch gives 0.
+    """
+    weights = jnp.ones(prediction.shape[-1]) if weights is None else weights
+    error = jnp.where(frame_mask[..., None], weights * (prediction - target) ** 2, 0.0)
+    count = jnp.maximum(frame_mask.sum() * weights.sum(), 1e-6)
     return error.sum() / count
 
 
 def diffusion_loss(model: Denoiser, schedule: Schedule, params: Any, data: PlannerData,
-                   index: jax.Array, key: jax.Array, cond_drop: float) -> jax.Array:
-    """x0 MSE of the pairs `index` (B,) at random timesteps, text dropped at `cond_drop`."""
+                   index: jax.Array, key: jax.Array, cond_drop: float,
+                   weights: jax.Array | None = None) -> jax.Array:
+    """x0 MSE of the pairs `index` (B,) at random timesteps, text dropped at `cond_drop`,
+    features weighted by `weights` (F,) (`feature_weights`; None: unweighted)."""
     t_key, noise_key, drop_key = jax.random.split(key, 3)
     x0 = data.features[index]
     frame_mask = jnp.arange(x0.shape[1]) < data.lengths[index][:, None]
@@ -170,7 +190,7 @@ def diffusion_loss(model: Denoiser, schedule: Schedule, params: Any, data: Plann
     text = data.text_index[index]
     prediction = model.apply(params, x_t, t, data.tokens[text].astype(jnp.float32),
                              data.token_mask[text], frame_mask, drop)
-    return masked_mse(prediction, x0, frame_mask)
+    return masked_mse(prediction, x0, frame_mask, weights)
 
 
 class TrainState(NamedTuple):
@@ -192,13 +212,14 @@ def make_update(config: TrainConfig, model: Denoiser, schedule: Schedule,
                 optimizer: optax.GradientTransformation):
     """update(params, ema, opt_state, iteration, data, key) -> (params, ema, opt_state,
     loss, grad_norm), jit-compiled."""
+    weights = jnp.asarray(feature_weights(config.root_weight))
 
     @jax.jit
     def update(params, ema, opt_state, iteration, data, key):
         index_key, loss_key = jax.random.split(key)
         index = jax.random.randint(index_key, (config.batch,), 0, data.lengths.shape[0])
         loss, grads = jax.value_and_grad(diffusion_loss, argnums=2)(
-            model, schedule, params, data, index, loss_key, config.cond_drop)
+            model, schedule, params, data, index, loss_key, config.cond_drop, weights)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         decay = jnp.minimum(config.ema_decay, (1.0 + iteration) / (10.0 + iteration))
@@ -290,33 +311,63 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
     state = TrainState(params, params, optimizer.init(params), 0,
                        jax.random.PRNGKey(config.seed + 1))
     state = load_run(run_dir, state) or state
-    run_info = {"train": asdict(config), "model": asdict(model_config),
+    previous = load_json(run_dir / "progress.json") if (run_dir / "progress.json").exists() \
+        else {}
+    # A run continued with another root weight (e.g. fine-tuning) records from when each held.
+    # (A run saved before the weight existed trained with 1.)
+    earlier = previous["train"].get("root_weight", 1.0) if previous else config.root_weight
+    phases = previous.get("phases") or [{"from_iteration": 0, "root_weight": earlier}]
+    if phases[-1]["root_weight"] != config.root_weight:
+        phases.append({"from_iteration": state.iteration, "root_weight": config.root_weight})
+    run_info = {"phases": phases, "train": asdict(config), "model": asdict(model_config),
                 "schedule": asdict(schedule_config), "data_hash": data_hash,
                 "train_pairs": len(pairs), "val_pairs": len(val_pairs),
                 "params_count": count_params(params)}
+
+    def step(params, ema, opt_state, iteration, key):
+        params, ema, opt_state, loss, grad_norm = update(params, ema, opt_state, iteration,
+                                                         data, key)
+        return params, ema, opt_state, {"loss": float(loss), "grad_norm": float(grad_norm)}
+
+    return run_loop(step, state, config.iterations, run_dir, run_info,
+                    checkpoint_every=config.checkpoint_every, val_every=config.val_every,
+                    validate=None if val is None else lambda ema: {"val_loss": float(val(ema))},
+                    desc="planner", shown=("loss", "val_loss"), progress=progress)
+
+
+StepFn = Callable[[Any, Any, Any, int, jax.Array], tuple[Any, Any, Any, dict[str, float]]]
+
+
+def run_loop(step: StepFn, state: TrainState, iterations: int, run_dir: Path,
+             run_info: dict[str, Any], *, checkpoint_every: int, val_every: int,
+             validate: Callable[[Any], dict[str, float]] | None, desc: str,
+             shown: Sequence[str], progress: bool = True) -> TrainState:
+    """The resumable loop of the EMA trainers (this one and the evaluator's).
+
+    step(params, ema, opt_state, iteration, key) -> (params, ema, opt_state, metrics) makes
+    one update; every iteration appends {"iteration", **metrics, "seconds", "time"} (plus
+    validate(ema)'s metrics every `val_every` and at the end) to run_dir/log.jsonl, the bar
+    shows the `shown` metrics, and the state is saved every `checkpoint_every` and at the end.
+    """
     log_path = run_dir / "log.jsonl"
-    bar = tqdm(total=config.iterations, initial=state.iteration, disable=not progress,
-               desc="planner", dynamic_ncols=True)
+    bar = tqdm(total=iterations, initial=state.iteration, disable=not progress, desc=desc,
+               dynamic_ncols=True)
     params, ema, opt_state, key = state.params, state.ema, state.opt_state, state.key
     iteration = state.iteration
-    while iteration < config.iterations:
+    while iteration < iterations:
         key, step_key = jax.random.split(key)
         start = time.perf_counter()
-        params, ema, opt_state, loss, grad_norm = update(params, ema, opt_state, iteration,
-                                                         data, step_key)
-        record = {"iteration": iteration + 1, "loss": float(loss),
-                  "grad_norm": float(grad_norm), "seconds": time.perf_counter() - start,
-                  "time": time.time()}
+        params, ema, opt_state, metrics = step(params, ema, opt_state, iteration, step_key)
+        record = {"iteration": iteration + 1, **metrics,
+                  "seconds": time.perf_counter() - start, "time": time.time()}
         iteration += 1
-        if val is not None and (iteration % config.val_every == 0
-                                or iteration == config.iterations):
-            record["val_loss"] = float(val(ema))
+        if validate is not None and (iteration % val_every == 0 or iteration == iterations):
+            record |= validate(ema)
         with log_path.open("a") as f:
             f.write(json.dumps(record) + "\n")
-        bar.set_postfix(loss=f"{record['loss']:.4f}", **(
-            {"val": f"{record['val_loss']:.4f}"} if "val_loss" in record else {}))
+        bar.set_postfix({name: f"{record[name]:.4f}" for name in shown if name in record})
         bar.update(1)
-        if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
+        if iteration % checkpoint_every == 0 or iteration == iterations:
             save_run(run_dir, TrainState(params, ema, opt_state, iteration, key), run_info)
     bar.close()
     return TrainState(params, ema, opt_state, iteration, key)
@@ -389,14 +440,22 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
     save_json(out_dir / "config.json", info)
     plot_curve(log, curve_png)
     model = progress["model"]
+    phases = progress.get("phases") or [{"from_iteration": 0, "root_weight": 1.0}]
+    ends = [phase["from_iteration"] for phase in phases[1:]] + [iteration]
     card = [
         "# Diffusion planner checkpoint",
         "",
         "Text-conditioned x0-predicting transformer (core/planner/model.py) over planner "
         "features (core/planner/features.py), trained by core/planner/train.py.",
         "",
-        f"- Command: `.venv/bin/python -m core.planner.train --iterations {iteration} "
-        f"--run-dir {run_dir} --export {out_dir}`",
+        "- Command" + ("s, in order" if len(phases) > 1 else "") + ": " + "; ".join(
+            f"`.venv/bin/python -m core.planner.train --iterations {end} --run-dir {run_dir}"
+            + (f" --root-weight {phase['root_weight']:g}" if phase["root_weight"] != 1 else "")
+            + (f" --export {out_dir}`" if end == iteration else "`")
+            for phase, end in zip(phases, ends, strict=True)),
+        "- Root-trajectory loss weight (`feature_weights`): " + ", ".join(
+            f"{phase['root_weight']:g} from iteration {phase['from_iteration']}"
+            for phase in phases) + "; the held-out loss is always unweighted",
         f"- Iterations: {iteration} at batch {progress['train']['batch']}; optimiser time "
         f"{wall / 3600:.2f} h on the 2-core development CPU (sum of per-iteration times)",
         f"- Data: text-motion corpus {progress['data_hash']}, {progress['train_pairs']} train "
@@ -422,16 +481,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--run-dir", type=Path, default=Path("runs/planner"))
     parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
     parser.add_argument("--batch", type=int, default=TrainConfig.batch)
+    parser.add_argument("--root-weight", type=float, default=None,
+                        help="loss weight of the root trajectory features (default "
+                             f"{TrainConfig.root_weight}; given when resuming, it changes "
+                             "the run's weight from its current iteration on)")
     parser.add_argument("--export", type=Path, default=None,
                         help="after training, write the checkpoint directory here")
     args = parser.parse_args(argv)
-    config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch)
+    weight = {} if args.root_weight is None else {"root_weight": args.root_weight}
+    config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch, **weight)
     model_config = DenoiserConfig()
     schedule_config = ScheduleConfig()
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
-        config = replace(TrainConfig(**data["train"]), iterations=args.iterations)
+        config = replace(TrainConfig(**data["train"]), iterations=args.iterations, **weight)
         model_config = DenoiserConfig(**data["model"])
         schedule_config = ScheduleConfig(**data["schedule"])
     start = time.perf_counter()

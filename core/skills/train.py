@@ -270,6 +270,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
     parser.add_argument("--batch", type=int, default=TrainConfig.batch)
     parser.add_argument("--window", type=int, default=TrainConfig.window)
+    parser.add_argument("--truncate-every", type=int, default=TrainConfig.truncate_every)
+    parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
     parser.add_argument("--init-from", type=Path, default=None,
@@ -279,7 +281,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="after training, write the checkpoint directory here")
     args = parser.parse_args(argv)
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
-                     window=args.window)
+                     window=args.window, truncate_every=args.truncate_every,
+                     learning_rate=args.learning_rate)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden))
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"
