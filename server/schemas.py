@@ -140,9 +140,10 @@ class WaypointOutcome(BaseModel):
 
 
 class Timings(BaseModel):
-    total_s: float
-    planning_s: float
-    simulation_s: float
+    total_s: float = Field(description="wall time of the rollout [s]")
+    planning_s: float = Field(description="the plans' sampling; the next plan is sampled while "
+                              "the frames before it simulate, so this overlaps simulation_s")
+    simulation_s: float = Field(description="total_s less the time spent waiting for plans")
     queued_s: float = Field(description="time waiting for an earlier /generate to finish")
 
 

@@ -162,6 +162,19 @@ def test_offline_rollouts_make_the_frames_single_steps_make(actor: Actor):
     assert chunked.plans_made == one_by_one.plans_made >= 2
 
 
+def test_generate_samples_plans_ahead_and_is_still_deterministic(actor: Actor):
+    """/generate samples the next plan while frames simulate; it is joined where it is due,
+    whatever the timing, so one seed gives one motion."""
+    first = generate(actor, "a person walks forward", seconds=1.5, seed=4)
+    again = generate(actor, "a person walks forward", seconds=1.5, seed=4)
+    np.testing.assert_array_equal(first.q, again.q)
+    assert [p["start_frame"] for p in first.plans] == [p["start_frame"] for p in again.plans]
+    # Without falls, each continuation is requested lookahead_frames before its switch.
+    starts = [p["start_frame"] for p in first.plans]
+    if "fell" not in [e["type"] for e in first.events]:
+        assert starts[1] == FAST.execute_frames - FAST.lookahead_frames
+
+
 def test_offline_rollouts_stop_at_the_frame_a_flag_is_reached(actor: Actor):
     session = Session(actor, seed=8, instruction="a person walks forward")
     session.step()

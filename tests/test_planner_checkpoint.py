@@ -37,9 +37,10 @@ def test_walking_forward_moves_the_root_more_than_a_metre(planner: Planner) -> N
     assert net > 1.0, net
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 open: the 4000-iteration planner's root wanders "
-                   "0.5-1.1 m when standing still (its root x, y is imprecise: even frame 0 "
-                   "lands 0.4-0.6 m off the origin); strict, so this fails once it passes")
+@pytest.mark.xfail(strict=True, reason="issue 4 open: the planner's root wanders 0.7-0.85 m "
+                   "when standing still (5,500 iterations, root-weighted from 4,000; the "
+                   "corpus's standing clips do not move at all); strict, so this fails once "
+                   "it passes")
 def test_standing_still_keeps_the_root_within_30_cm(planner: Planner) -> None:
     _, farthest = root_travel(planner, "a person stands still", seed=0)
     assert farthest < 0.3, farthest

@@ -1,13 +1,15 @@
 """Generate a whole simulated motion at once (what `POST /generate` returns).
 
-The same `Session` loop as the live stream, with plans sampled synchronously (no planner
-thread) and the frames between two replanning points run as one compiled rollout
-(`Session.advance`), as fast as the CPU allows.
+The same `Session` loop as the live stream, as fast as the CPU allows: the frames between
+two replanning points run as one compiled rollout and the next plan is sampled in a
+planner thread meanwhile, joined exactly where it is due (`Session.advance`), so a seed
+always gives the same motion.
 """
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,7 +31,9 @@ class Rollout:
     plans: list[dict[str, Any]]
     waypoints_reached: list[int | None]  # per flag: the frame it was reached, or None
     events: list[dict[str, Any]]
-    timings: dict[str, float] = field(default_factory=dict)  # [s]
+    # [s] total_s; planning_s, the plans' sampling (partly while frames simulate);
+    # simulation_s, total_s less the time spent waiting for plans
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 def generate(actor: Actor, instruction: str, seconds: float,
@@ -42,7 +46,15 @@ def generate(actor: Actor, instruction: str, seconds: float,
         plans.append({"start_frame": plan.requested_at, "q": plan.q,
                       "history_frames": plan.history_frames, "seconds": plan.seconds})
 
-    session = Session(actor, seed=seed, instruction=instruction, on_plan=record)
+    # One planner thread: the next plan is sampled while the frames before it simulate.
+    with ThreadPoolExecutor(1, thread_name_prefix="generate-planner") as pool:
+        return _generate(Session(actor, seed=seed, instruction=instruction,
+                                 planner_pool=pool, on_plan=record),
+                         plans, seconds, waypoints, start)
+
+
+def _generate(session: Session, plans: list[dict[str, Any]], seconds: float,
+              waypoints: list[tuple[float, float]] | None, start: float) -> Rollout:
     if waypoints:
         session.set_waypoints(list(waypoints))
     frames = [(session.q, session.pos, session.rot)]
@@ -56,9 +68,8 @@ def generate(actor: Actor, instruction: str, seconds: float,
                 events.append(event)
                 if event["type"] == "flag_reached":
                     reached[event["index"]] = event["frame"]
-    plan_seconds = sum(plan["seconds"] for plan in plans)
     q, pos, rot = (np.stack(x) for x in zip(*frames, strict=True))
     total = time.perf_counter() - start
     return Rollout(q, pos, rot, plans, reached, events,
-                   {"total_s": total, "planning_s": plan_seconds,
-                    "simulation_s": total - plan_seconds})
+                   {"total_s": total, "planning_s": sum(plan["seconds"] for plan in plans),
+                    "simulation_s": total - session.waited_s})

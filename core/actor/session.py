@@ -95,6 +95,7 @@ class Session:
         self.frame_index = 0
         self.plan: PlanResult | None = None
         self.plans_made = 0
+        self.waited_s = 0.0  # wall time spent waiting for plans (`begin_step(wait_at_switch)`)
         self._cursor = 0  # plan frame the simulation is at
         self._generation = 0
         self._pending: Future | PlanResult | None = None
@@ -126,15 +127,20 @@ class Session:
         target = self.begin_step()
         return self.end_step(target, *self.actor.step(self.state, target))
 
-    def begin_step(self) -> TrackTarget:
+    def begin_step(self, wait_at_switch: bool = False) -> TrackTarget:
         """The first half of `step`: apply commands, join plans and return the target of
-        this control step. The caller steps the physics from `self.state` (alone, or batched
-        with other sessions' states: `Actor.step_many`) and passes the result to `end_step`."""
+        this control step. The caller steps the physics from `self.state` and passes the
+        result to `end_step`.
+
+        wait_at_switch: with a planner pool, wait for a pending plan when it is due (the
+        current plan's switch frame, or no plan at all) instead of going on without it, so
+        that where plans take over does not depend on how fast they were sampled.
+        """
         self._apply_commands()
-        self._join_plan()
+        self._join_plan(wait_at_switch and self._plan_due())
         if self._wants_next_plan():
             self._request_plan("continue")
-            self._join_plan()
+            self._join_plan(wait_at_switch and self.plan is None)
         return self._next_target()
 
     def end_step(self, target: TrackTarget, state: Any, q: np.ndarray, pos: np.ndarray,
@@ -166,15 +172,18 @@ class Session:
         frames up to the next replanning point run as one compiled rollout
         (`Actor.rollout`). The frames are the ones `step` would have made one by one.
 
-        For a session without a planner pool, whose commands were all given before the call.
+        For a session whose commands were all given before the call. With a planner pool the
+        next plan is sampled `lookahead_frames` ahead, while those frames are simulated, and
+        joined exactly at the switch frame (`begin_step(wait_at_switch=True)`), so the result
+        does not depend on timing either.
         """
-        target = self.begin_step()
+        target = self.begin_step(wait_at_switch=True)
         if self.plan is None or max_frames <= 1 or self.actor.has_box(self.state):
             return [self.end_step(target, *self.actor.step(self.state, target))]
         first = self._cursor  # the plan frame `target` is
-        c = self.config
-        switch_at = min(self.plan.history_frames - 1 + c.execute_frames, len(self.plan.q) - 1)
-        count = min(max(switch_at - first, 0) + 1, max_frames, self.actor.chunk_frames)
+        # The last frame of this rollout: where the next plan is requested, or joined.
+        end = self._switch_frame() - (0 if self._pending is not None else self._lead())
+        count = min(max(end - first, 0) + 1, max_frames, self.actor.chunk_frames)
         rows = np.minimum(np.arange(first, first + count), len(self.plan.q) - 1)
         targets = jax.tree.map(lambda x: x[rows], self.plan.targets)
         flag = self.current_flag
@@ -261,12 +270,17 @@ class Session:
         return PlanResult(q, plan_targets(q), len(history), requested_at, generation,
                           time.perf_counter() - start, flag, waypoint_world)
 
-    def _join_plan(self) -> None:
+    def _join_plan(self, wait: bool = False) -> None:
         pending = self._pending
-        if pending is None or (isinstance(pending, Future) and not pending.done()):
+        if pending is None or (isinstance(pending, Future) and not pending.done() and not wait):
             return
         self._pending = None
-        result = pending.result() if isinstance(pending, Future) else pending
+        if isinstance(pending, Future):
+            begin = time.perf_counter()
+            result = pending.result()
+            self.waited_s += time.perf_counter() - begin
+        else:
+            result = pending
         if result.generation != self._pending_generation:
             return  # superseded by a newer command
         # Plan frame k - 1 is the simulated frame `requested_at`; frames have passed since.
@@ -278,15 +292,24 @@ class Session:
         self._event("plan", seconds=round(result.seconds, 4), frames=len(result.q),
                     instruction=self.instruction, flag=result.flag_index)
 
+    def _switch_frame(self) -> int:
+        """The frame of the current plan at which the next one takes over."""
+        return min(self.plan.history_frames - 1 + self.config.execute_frames,
+                   len(self.plan.q) - 1)
+
+    def _lead(self) -> int:
+        """Frames before the switch at which the next plan is requested."""
+        return self.config.lookahead_frames if self._pool is not None else 0
+
+    def _plan_due(self) -> bool:
+        return self.plan is None or self._cursor >= self._switch_frame()
+
     def _wants_next_plan(self) -> bool:
         if self._pending is not None:
             return False
         if self.plan is None:
             return True
-        c = self.config
-        lead = c.lookahead_frames if self._pool is not None else 0
-        switch_at = min(self.plan.history_frames - 1 + c.execute_frames, len(self.plan.q) - 1)
-        return self._cursor >= switch_at - lead
+        return self._cursor >= self._switch_frame() - self._lead()
 
     def _next_target(self) -> TrackTarget:
         if self.plan is None:
