@@ -13,8 +13,9 @@ inpainted), the peak root speed (jumps), how well the facing follows the directi
 travel, and the evaluator's top-3 R-precision of the plans for their text (against 31 other
 test captions) beside that of plans without a waypoint; the paper's sparse inpainting
 (start and end frames only) is scored as an ablation at the last frame it leaves free. And
-the time of one 196-frame plan (batch 1, with guidance) at 50, 10 and 20 steps. `--quick` shrinks the counts (stated
-in the output). Prints tables; with --json the last line is one JSON object.
+the time of one 196-frame plan (batch 1, with guidance) at 50, 10 and 20 steps. `--quick`
+shrinks the counts (stated in the output). Prints tables; with --json the last line is one
+JSON object.
 """
 
 from __future__ import annotations
