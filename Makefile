@@ -40,8 +40,11 @@ bench-character: $(INSTALLED)
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --run-dir runs/tracker --export checkpoints/tracker
 
+# The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 train-planner: $(INSTALLED)
-	$(PY) -m core.planner.train --iterations 6000 --run-dir runs/planner --export checkpoints/planner
+	$(PY) -m core.planner.train --iterations 4000 --run-dir runs/planner
+	$(PY) -m core.planner.train --iterations 5500 --run-dir runs/planner --root-weight 10 \
+		--export checkpoints/planner
 
 train-evaluator: $(INSTALLED)
 	$(PY) -m core.eval.train_evaluator --iterations 1000 --run-dir runs/evaluator \

@@ -151,6 +151,21 @@ def test_bad_websocket_messages_get_errors_and_the_stream_goes_on(client: TestCl
         assert _next_of(ws, "frame")["index"] > 0
 
 
+def test_frames_carry_the_thrown_box_after_a_push(client: TestClient) -> None:
+    with client.websocket_connect("/ws") as ws:
+        assert ws.receive_json()["state"] == "ready"
+        assert _next_of(ws, "frame")["box"] is None
+        ws.send_text('{"type": "push"}')
+        assert _next_of(ws, "accepted")["command"] == "push"
+        for _ in range(200):
+            frame = _next_of(ws, "frame")
+            if frame["box"] is not None:
+                break
+        box = frame["box"]
+        assert len(box["pos"]) == 3 and len(box["rot"]) == 4
+        assert np.linalg.norm(np.subtract(box["pos"][:2], frame["root"]["pos"][:2])) < 3.0
+
+
 def _next_of(ws, kind: str) -> dict:
     """The next message of type `kind`, skipping frames and status."""
     for _ in range(10_000):
