@@ -11,7 +11,8 @@ is one JSON object:
   events include the plan made for it (what a user waits for before the motion changes);
 - fps_1_session, fps_4_sessions_min: frames received per second with one live socket, and
   the slowest of four at once;
-- generate_6s_seconds: wall time of POST /generate for 6 s of motion;
+- generate_6s_seconds: wall time of POST /generate for 6 s of motion, the median of
+  GENERATE_SEEDS requests (seeds differ, so do the motions; all of them are listed);
 - bad_inputs_tried / bad_inputs_crashed: malformed and out-of-range REST bodies and
   websocket messages sent while another socket streams; "crashed" counts any that did not
   get a 4xx / error message, stopped the other stream, or took the server down.
@@ -37,6 +38,7 @@ import websockets
 from core.viz.render_character import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
+GENERATE_SEEDS = (0, 1, 2, 3, 4)  # one timed POST /generate each
 START_TIMEOUT_S = 900.0  # the first start compiles everything (cached afterwards)
 INSTRUCTIONS = ("a person walks forward", "a person runs", "someone jumps up",
                 "a person waves with the right hand", "a person kicks", "a person turns left",
@@ -195,13 +197,17 @@ async def bad_inputs(base: str, url: str) -> tuple[int, int, list[str]]:
     return tried, len(failures), failures
 
 
-async def generate_seconds(base: str) -> float:
+async def generate_seconds(base: str) -> list[float]:
+    """Wall time of POST /generate for 6 s of "a person walks forward", once per seed."""
+    times = []
     async with httpx.AsyncClient(base_url=base, timeout=600) as http:
-        start = time.perf_counter()
-        reply = await http.post("/generate", json={"instruction": "a person walks forward",
-                                                   "seconds": 6.0})
-        reply.raise_for_status()
-        return time.perf_counter() - start
+        for seed in GENERATE_SEEDS:
+            start = time.perf_counter()
+            reply = await http.post("/generate", json={"instruction": "a person walks forward",
+                                                       "seconds": 6.0, "seed": seed})
+            reply.raise_for_status()
+            times.append(time.perf_counter() - start)
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         "fps_1_session": round(fps_1[0], 2),
         "fps_4_sessions_min": round(min(fps_4), 2),
         "fps_4_sessions": [round(f, 2) for f in fps_4],
-        "generate_6s_seconds": round(generate_s, 3),
+        "generate_6s_seconds": round(float(np.median(generate_s)), 3),
+        "generate_6s_seconds_all": [round(t, 3) for t in generate_s],
         "bad_inputs_tried": tried,
         "bad_inputs_crashed": crashed + (0 if alive else 1),
         "server_start_s": round(start_s, 1),

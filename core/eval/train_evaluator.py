@@ -25,9 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import serialization
 
-from core.checkpoint import load_json, load_tensors, save_json, save_tensors
+from core.checkpoint import load_json, save_json
 from core.data.library import default_cache_dir
 from core.eval.evaluator import ContrastiveModel, Evaluator, EvaluatorConfig, info_nce, init_params
 from core.eval.metrics import r_precision
@@ -37,9 +36,9 @@ from core.planner.train import (
     TEXT_ENCODER_ID,
     PlannerData,
     TrainState,
+    export_ema_weights,
     load_run,
     prepare_data,
-    read_log,
     run_feature_stats,
     run_loop,
 )
@@ -180,14 +179,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path, splits: dict[str, Pairs],
     """Write params.safetensors (EMA weights + feature statistics), config.json and card.md
     for the run's latest state; the card gets R-precision of each split in `splits` (>= 32
     pairs each), measured on the exported files. Returns those accuracies."""
-    progress = load_json(run_dir / "progress.json")
-    state = serialization.msgpack_restore((run_dir / "state.msgpack").read_bytes())
-    stats = load_tensors(run_dir / "feature_stats.safetensors")
+    progress, log = export_ema_weights(run_dir, out_dir)
     iteration = progress["iteration"]
-    save_tensors(out_dir / "params.safetensors",
-                 {"params": state["ema"]["params"], "feature_stats": stats},
-                 metadata={"iteration": str(iteration)})
-    log = [r for r in read_log(run_dir) if r["iteration"] <= iteration]
     wall = float(sum(r["seconds"] for r in log))
     final_loss = float(np.mean([r["loss"] for r in log[-100:]]))
     info = {"format": "insactor-evaluator", "model": progress["model"],

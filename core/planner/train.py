@@ -405,9 +405,10 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
-def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG) -> None:
-    """Write params.safetensors (EMA weights + feature statistics), config.json and card.md
-    for the run's latest state, and the training curve to `curve_png`."""
+def export_ema_weights(run_dir: Path, out_dir: Path) -> tuple[dict[str, Any], list[dict]]:
+    """out_dir/params.safetensors from the run's latest state (EMA weights + feature
+    statistics), shared by the EMA trainers' exports; returns the run's progress record
+    and its log up to that state's iteration."""
     progress = load_json(run_dir / "progress.json")
     state = serialization.msgpack_restore((run_dir / "state.msgpack").read_bytes())
     stats = load_tensors(run_dir / "feature_stats.safetensors")
@@ -415,7 +416,14 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
     save_tensors(out_dir / "params.safetensors",
                  {"params": state["ema"]["params"], "feature_stats": stats},
                  metadata={"iteration": str(iteration)})
-    log = [r for r in read_log(run_dir) if r["iteration"] <= iteration]
+    return progress, [r for r in read_log(run_dir) if r["iteration"] <= iteration]
+
+
+def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG) -> None:
+    """Write params.safetensors (EMA weights + feature statistics), config.json and card.md
+    for the run's latest state, and the training curve to `curve_png`."""
+    progress, log = export_ema_weights(run_dir, out_dir)
+    iteration = progress["iteration"]
     tail = log[-100:]
     final_loss = float(np.mean([r["loss"] for r in tail]))
     vals = [r["val_loss"] for r in log if "val_loss" in r]
