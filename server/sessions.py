@@ -72,7 +72,7 @@ class LiveSession:
         self.id = session_id
         self.kind = kind
         self.session = session
-        self._stepper = stepper
+        self.lane = stepper
         self._on_frame = on_frame
         self._on_error = on_error
         self._started = False
@@ -86,16 +86,16 @@ class LiveSession:
     def start(self) -> None:
         """Frames flow from the next stepping round on."""
         self._started = True
-        self._stepper.add(self)
+        self.lane.add(self)
 
     def stop(self) -> None:
         """Stop stepping; from any other thread, returns once no step of it is running."""
         self._stop.set()
-        self._stepper.remove(self)
+        self.lane.remove(self)
 
     @property
     def running(self) -> bool:
-        return self._started and not self._stop.is_set() and self._stepper.alive
+        return self._started and not self._stop.is_set() and self.lane.alive
 
     def stats(self) -> SessionStats:
         steps, sent = list(self._step_s), list(self._sent_at)
@@ -238,7 +238,7 @@ class SessionManager:
             session_id = self._next_id
             self._next_id += 1
             lane = min(self.lanes, key=lambda stepper: sum(
-                live._stepper is stepper for live in self._sessions.values()))
+                live.lane is stepper for live in self._sessions.values()))
             self._opening += 1  # the slot is held while the Session is built, unlocked
         try:
             session = Session(self.actor, seed=session_id, planner_pool=self.pool)

@@ -80,14 +80,14 @@ class Actor:
         box_sim = replace(sim, projectile=True)
         self.box_sim_config, self.box_sys = box_sim, load_system(box_sim)
         self.perturbation = PerturbationConfig()
-        self._step = jax.jit(self._step_fn(sim, self.sys))
+        step = self._step_fn(sim, self.sys)
+        self._step = jax.jit(step)
         self._step_box = jax.jit(self._step_fn(box_sim, self.box_sys))
         self._push = jax.jit(self._push_impl)
         self._settle = jax.jit(lambda state: init(sim, self.sys, humanoid_q(state),
                                                   humanoid_qd(state)))
         self._standing = jax.jit(self._standing_impl)
-        self._rollout = jax.jit(make_rollout(self._step_fn(sim, self.sys), config.fall_frames,
-                                             config.waypoint_reach_m))
+        self._rollout = jax.jit(make_rollout(step, config.fall_frames, config.waypoint_reach_m))
 
     @property
     def max_frames(self) -> int:
