@@ -41,9 +41,16 @@ train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --run-dir runs/tracker --export checkpoints/tracker
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
+# Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
+# fine-tuned into root steps, then with the integrated-path loss (docs/planner.md).
 train-planner: $(INSTALLED)
-	$(PY) -m core.planner.train --iterations 4000 --run-dir runs/planner
+	$(PY) -m core.planner.train --iterations 4000 --run-dir runs/planner --root-encoding positions
 	$(PY) -m core.planner.train --iterations 5500 --run-dir runs/planner --root-weight 10 \
+		--export runs/planner_positions
+	$(PY) -m core.planner.train --iterations 1500 --run-dir runs/planner_steps --root-weight 10 \
+		--root-encoding steps --init-from runs/planner_positions --export runs/planner_steps1500
+	$(PY) -m core.planner.train --iterations 1500 --run-dir runs/planner_path --root-weight 10 \
+		--root-encoding steps --path-weight 1 --init-from runs/planner_steps1500 \
 		--export checkpoints/planner
 
 train-evaluator: $(INSTALLED)

@@ -12,7 +12,11 @@ final root within 0.5 m of the target (by construction: the path and the end fra
 inpainted), the peak root speed (jumps), how well the facing follows the direction of
 travel, and the evaluator's top-3 R-precision of the plans for their text (against 31 other
 test captions) beside that of plans without a waypoint; the paper's sparse inpainting
-(start and end frames only) is scored as an ablation at the last frame it leaves free. And
+(start and end frames only) is scored as an ablation at the last frame it leaves free. The
+travel checks of the planner's tests over many seeds: 6 s plans of "a person stands still"
+(the root's farthest distance from its start) and of "a person walks forward" (net), and
+the first planned step after a standing history (a jump there is a teleported target for
+the tracker). And
 the time of one 196-frame plan (batch 1, with guidance) at 50, 10 and 20 steps. `--quick`
 shrinks the counts (stated in the output). Prints tables; with --json the last line is one
 JSON object.
@@ -30,8 +34,12 @@ import numpy as np
 
 from core.checkpoint import load_json
 from core.data.corpus import load_corpus
+from core.data.library import load_library
 from core.eval.benchmark_tasks import (
     SCORE_NAMES,
+    TRAVEL_FRAMES,
+    TRAVEL_STAND_MAX,
+    TRAVEL_WALK_MIN,
     WAYPOINT_HALF_SIDE,
     WAYPOINT_RADIUS,
     WAYPOINT_TEXT,
@@ -41,6 +49,7 @@ from core.eval.benchmark_tasks import (
     last_free_frame,
     peak_root_speed,
     plan_seconds,
+    root_travel,
     summarise,
     text_motion_scores,
     waypoint_success,
@@ -57,6 +66,8 @@ GUIDANCE = 2.5  # classifier-free guidance scale (Planner.plan's default)
 BATCH = 16  # texts per planner call (fixed: one compilation per step count)
 PLAN_FRAMES = 196  # frames (6.5 s) of the timed plans and of the waypoint plans
 SEED = 0
+STAND_TEXT = "a person stands still"
+HISTORY_FRAMES = 10  # frames of history before the seam-step plans
 
 
 def interval_json(value: Interval) -> dict[str, float | list[float]]:
@@ -140,6 +151,23 @@ def main() -> None:
         "sparse_peak_speed": peak_root_speed(sparse_plans),
     }
 
+    travel, seam = {}, {}
+    # As the live loop plans: after frames the character has already played (here standing).
+    history = np.repeat(load_library().motion("getup_facedown").q[-1:], HISTORY_FRAMES, axis=0)
+    for name, text in (("stand", STAND_TEXT), ("walk", WAYPOINT_TEXT)):
+        plans = np.stack(batched_plans(
+            planner, [text] * waypoint_count, [TRAVEL_FRAMES] * waypoint_count,
+            jax.random.fold_in(key, 3), batch=BATCH, ddim_steps=STEPS[0], guidance=GUIDANCE,
+            desc=f"{name}, {TRAVEL_FRAMES} frames"))
+        travel[name] = dict(zip(("net", "farthest"), root_travel(plans), strict=True))
+        continued = np.stack(batched_plans(
+            planner, [text] * waypoint_count, [TRAVEL_FRAMES] * waypoint_count,
+            jax.random.fold_in(key, 4), batch=BATCH, ddim_steps=STEPS[0], guidance=GUIDANCE,
+            desc=f"{name} after a history", history=history))
+        seam[name] = np.linalg.norm(continued[:, HISTORY_FRAMES, :2]
+                                    - continued[:, HISTORY_FRAMES - 1, :2], axis=-1)
+    stand_far, walk_net = travel["stand"]["farthest"], travel["walk"]["net"]
+
     main_scores = planned[STEPS[0]]
     print(f"\ntext-motion metrics, test split ({len(pairs)} pairs), mean ± 95% over "
           f"{repetitions} repetition(s); planner: DDIM {STEPS[0]} steps, guidance {GUIDANCE}")
@@ -164,6 +192,17 @@ def main() -> None:
           f"{WAYPOINT_RADIUS} m at frame {free_frame}, the last one not pinned: "
           f"{waypoint['sparse_success']:.3f}; peak root speed median "
           f"{np.median(waypoint['sparse_peak_speed']):.2f} m/s")
+    print(f"\ntravel in {TRAVEL_FRAMES} frames ({waypoint_count} plans each, DDIM {STEPS[0]}):\n"
+          f"  '{STAND_TEXT}': farthest from the start median {np.median(stand_far):.2f} m, "
+          f"max {stand_far.max():.2f} m; under {TRAVEL_STAND_MAX} m: "
+          f"{(stand_far < TRAVEL_STAND_MAX).mean():.3f}\n"
+          f"  '{WAYPOINT_TEXT}': net median {np.median(walk_net):.2f} m, min "
+          f"{walk_net.min():.2f} m; over {TRAVEL_WALK_MIN} m: "
+          f"{(walk_net > TRAVEL_WALK_MIN).mean():.3f}\n"
+          f"  first planned step after a {HISTORY_FRAMES}-frame standing history: "
+          + ", ".join(f"'{text}' median {np.median(seam[name]):.3f} m, max "
+                      f"{seam[name].max():.3f} m"
+                      for name, text in (("stand", STAND_TEXT), ("walk", WAYPOINT_TEXT))))
 
     result = {
         "r_precision_real": {k: real[k].mean for k in ("top1", "top2", "top3")},
@@ -187,6 +226,13 @@ def main() -> None:
             np.median(waypoint["sparse_peak_speed"])),
         "waypoint_last_free_frame": free_frame,
         "waypoint_frames": PLAN_FRAMES,
+        "stand_farthest_median_m": float(np.median(stand_far)),
+        "stand_farthest_max_m": float(stand_far.max()),
+        "stand_within_0_3_m": float((stand_far < TRAVEL_STAND_MAX).mean()),
+        "walk_net_median_m": float(np.median(walk_net)),
+        "walk_over_1_m": float((walk_net > TRAVEL_WALK_MIN).mean()),
+        "history_seam_step_m": {name: {"median": float(np.median(v)), "max": float(v.max())}
+                                for name, v in seam.items()},
         **{f"plan_seconds_{s}_steps": speed[s]["seconds"] for s in sorted(speed)},
         "compile_s": {str(s): speed[s]["compile_s"] for s in sorted(speed)},
         "ddim_steps": STEPS[0],

@@ -195,6 +195,9 @@ def root_speed(pair: CorpusPair) -> float:
 def test_stand_run_walk(corpus: Corpus) -> None:
     for pair in singles(corpus, "stand"):
         assert np.linalg.norm(np.diff(pair.q[:, :3], axis=0), axis=1).sum() < 0.3
+    # Standing still is held for up to a whole plan window (6.5 s), not only a few seconds:
+    # a 6 s plan of it must be in the training data.
+    assert max(p.num_frames for p in singles(corpus, "stand")) > 180
     walk = [root_speed(p) for p in singles(corpus, "walk")]
     run = [root_speed(p) for p in singles(corpus, "run")]
     assert min(run) > 2.0 * max(walk)

@@ -22,6 +22,9 @@ from core.planner.features import (
     CanonicalFrame,
     FeatureStats,
     canonicalize,
+    decode_root,
+    encode_root,
+    encode_root_known,
     features_from_q,
     q_from_features,
 )
@@ -35,13 +38,16 @@ from core.planner.planner import (
 )
 from core.planner.schedule import Schedule, ScheduleConfig
 from core.planner.train import (
+    PathTerm,
     TrainConfig,
+    checkpoint_params,
     export_checkpoint,
     feature_weights,
     make_validation,
     masked_mse,
     prepare_data,
     read_log,
+    root_path_error,
     sequence_features,
     train,
 )
@@ -109,6 +115,30 @@ def test_canonical_start_is_at_the_origin_facing_plus_x(library: MotionLibrary) 
                                world[:, :2], atol=1e-9)
     np.testing.assert_allclose(place_in_world(canonical, world[0, :3], world[0, 3:7]), world,
                                atol=1e-9)
+
+
+def test_root_steps_invert_exactly_and_standing_is_zero(library: MotionLibrary) -> None:
+    features = sequence_features(library.motion("walk").q[:120])
+    steps = encode_root(features, "steps")
+    np.testing.assert_array_equal(steps[:, 2:], features[:, 2:])
+    np.testing.assert_array_equal(steps[0, ROOT_XY], features[0, ROOT_XY])
+    np.testing.assert_allclose(steps[1:, ROOT_XY].sum(0), features[-1, ROOT_XY], atol=1e-5)
+    np.testing.assert_allclose(decode_root(steps, "steps"), features, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda f: decode_root(
+        encode_root(f, "steps"), "steps"))(features)), features, atol=1e-5)
+    # Walking forward is ~1 m/s along +x; standing is zero at every frame.
+    assert 0.02 < np.median(steps[1:, 0]) < 0.05
+    standing = np.repeat(features[:1], 30, axis=0)
+    assert not encode_root(standing, "steps")[:, ROOT_XY].any()
+    assert encode_root(features, "positions") is features
+    with pytest.raises(ValueError, match="root encoding"):
+        encode_root(features, "velocity")
+    # A step is known where both of its frames' positions are.
+    known = np.zeros((1, 12, FEATURE_SIZE), bool)
+    known[0, :4, ROOT_XY] = known[0, 8:, ROOT_XY] = known[0, :, 50] = True
+    steps_known = encode_root_known(known, "steps")
+    assert steps_known[0, :, 0].tolist() == [True] * 4 + [False] * 5 + [True] * 3
+    np.testing.assert_array_equal(steps_known[..., 2:], known[..., 2:])
 
 
 def test_feature_stats_floor_and_round_trip() -> None:
@@ -231,12 +261,33 @@ def test_root_weight_emphasises_root_trajectory_errors() -> None:
         1.0 / weights.sum())
 
 
+def test_root_path_error_charges_drift_that_the_step_mse_barely_sees() -> None:
+    frames = 100
+    term = PathTerm(1.0, jnp.array([0.02, 0.0]), jnp.array([0.04, 0.02]))
+    frame_mask = jnp.arange(120)[None] < frames
+    target = jnp.zeros((1, 120, FEATURE_SIZE))
+    # A bias of 0.1 std in every y step: 2 mm per frame, 0.2 m over the 100 frames.
+    biased = target.at[:, :, 1].set(0.1)
+    drift = 0.002 * np.arange(1, frames + 1)
+    expected = float(np.mean(drift ** 2)) / 2  # y only, averaged over x and y
+    assert float(root_path_error(biased, target, frame_mask, term)) == pytest.approx(
+        expected, rel=1e-4)
+    assert float(masked_mse(biased, target, frame_mask)) == pytest.approx(0.01 / FEATURE_SIZE)
+    # Alternating errors cancel along the path; padded frames never count.
+    wobble = target.at[:, :, 1].set(jnp.where(jnp.arange(120) % 2 == 0, 0.1, -0.1))
+    assert float(root_path_error(wobble, target, frame_mask, term)) == pytest.approx(
+        0.002 ** 2 / 4, rel=1e-3)
+    padded = biased.at[:, frames:, :2].set(50.0)
+    assert float(root_path_error(padded, target, frame_mask, term)) == pytest.approx(
+        expected, rel=1e-4)
+
+
 def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEncoder,
                                        tmp_path: Path) -> None:
     pairs = [(library.motion(name).q[:196].astype(np.float32), caption)
              for name, caption in CAPTIONS.items()]
     config = TrainConfig(iterations=40, batch=8, learning_rate=2e-3, warmup=5,
-                         checkpoint_every=20, val_every=20)
+                         checkpoint_every=20, val_every=20, path_weight=1.0)
     run_dir = tmp_path / "run"
     state = train(config, TINY, run_dir, pairs=pairs, val_pairs=pairs[:2], encoder=encoder,
                   progress=False)
@@ -248,8 +299,10 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
     assert [r["iteration"] for r in log] == list(range(1, 46))
     assert all(np.isfinite(r["loss"]) for r in log)
     # The loss went down: the same fixed-noise loss before and after training.
-    stats = FeatureStats.from_sequences([sequence_features(q) for q, _ in pairs])
-    data = prepare_data(pairs, stats, TINY, encoder, None)
+    assert config.root_encoding == "steps"
+    stats = FeatureStats.from_sequences([encode_root(sequence_features(q), "steps")
+                                         for q, _ in pairs])
+    data = prepare_data(pairs, stats, TINY, encoder, None, "steps")
     schedule = Schedule.from_config(ScheduleConfig())
     fixed_loss = make_validation(Denoiser(TINY), schedule, data, seed=3)
     before = float(fixed_loss(init_params(TINY, jax.random.PRNGKey(config.seed))))
@@ -261,9 +314,11 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
     assert (tmp_path / "curve.png").stat().st_size > 0
     card = (out / "card.md").read_text()
     assert "--iterations 40 --run-dir" in card and "--root-weight 10 --export" in card
-    assert "1 from iteration 0, 10 from iteration 40" in card
+    assert "1 from iteration 0, 10 from iteration 40" in card and "encoded as steps" in card
+    assert "--run-dir " + str(run_dir) + " --root-encoding steps --path-weight 1`" in card
     info = load_json(out / "config.json")
     assert info["iterations"] == 45 and info["features"]["size"] == FEATURE_SIZE
+    assert info["features"]["root_encoding"] == "steps"
     assert np.isfinite(info["final_loss_last_100"]) and info["final_val_loss"] is not None
 
     planner = Planner.load(out, encoder=encoder)  # rebuilt from the files alone
@@ -292,3 +347,20 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
     np.testing.assert_array_equal(plan.q[-15:, :2], np.broadcast_to(target, (15, 2)))
     with pytest.raises(ValueError, match="num_frames"):
         planner.plan("a person walks", 197, key)
+
+    # A new run can start from the export (fine-tuning, here into absolute positions): its
+    # first loss is that of a trained network, and its card says where it came from.
+    fresh = read_log(run_dir)[0]["loss"]
+    tuned_dir = tmp_path / "tuned"
+    train(replace(config, iterations=2, root_encoding="positions", path_weight=0.0), TINY,
+          tuned_dir, pairs=pairs, encoder=encoder, init_from=out, progress=False)
+    assert read_log(tuned_dir)[0]["loss"] < 0.8 * fresh
+    export_checkpoint(tuned_dir, tmp_path / "tuned_export", curve_png=tmp_path / "c2.png")
+    card = (tmp_path / "tuned_export" / "card.md").read_text()
+    assert f"--init-from {out}" in card and "encoded as positions" in card
+    tuned = Planner.load(tmp_path / "tuned_export", encoder=encoder)
+    assert tuned.root_encoding == "positions"
+    plan = tuned.plan("a person walks forward", 60, key, ddim_steps=4, waypoint=target)
+    np.testing.assert_array_equal(plan.q[-15:, :2], np.broadcast_to(target, (15, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        checkpoint_params(out, init_params(replace(TINY, latent=16), jax.random.PRNGKey(0)))

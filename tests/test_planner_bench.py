@@ -17,6 +17,7 @@ from core.eval.benchmark_tasks import (
     heading_alignment,
     last_free_frame,
     peak_root_speed,
+    root_travel,
     summarise,
     text_motion_scores,
     waypoint_success,
@@ -126,6 +127,16 @@ def test_waypoint_success_at_the_final_and_the_last_free_frame() -> None:
     speed = peak_root_speed(q)
     np.testing.assert_allclose(speed[0], np.hypot(2.0, 1.0) / (frames - 1) * 30.0, rtol=1e-9)
     np.testing.assert_allclose(speed[1], np.hypot(2.0, 1.0) * 30.0, rtol=1e-9)
+
+
+def test_root_travel_is_net_and_farthest_distance_from_the_start() -> None:
+    q = np.zeros((2, 30, 35))
+    q[0, :, 0] = 5.0 + np.arange(30) * 0.04  # walks 1.16 m along +x from x = 5
+    q[1, :15, 1] = np.arange(15) * 0.02  # wanders 0.28 m along +y and comes back
+    q[1, 15:, 1] = q[1, 14, 1] - np.arange(15) * 0.02
+    net, farthest = root_travel(q)
+    np.testing.assert_allclose(net, [1.16, 0.0], atol=1e-9)
+    np.testing.assert_allclose(farthest, [1.16, 0.28], atol=1e-9)
 
 
 def test_heading_alignment_tells_forward_sideways_and_backwards() -> None:

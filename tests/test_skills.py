@@ -11,14 +11,17 @@ import numpy as np
 import optax
 import pytest
 
+from core.checkpoint import load_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
 from core.sim.simulator import SimConfig, load_system
+from core.skills.checkpoint import export_checkpoint
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
 from core.skills.references import build_bank, normalizer_from_bank, window_starts
 from core.skills.train import (
     TrainConfig,
+    balance_error,
     init_params,
     make_optimizer,
     make_rollout_loss,
@@ -67,6 +70,21 @@ def test_observation_is_invariant_to_the_heading_frame(library: MotionLibrary):
     assert a[0].shape == (STATE_SIZE,)
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-4)
     np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-4)
+
+
+def test_balance_error_is_height_drop_plus_tilt_of_the_pelvis_up_axis():
+    rng = np.random.default_rng(0)
+    ref = LinkState(jnp.asarray(rng.normal(size=(13, 3))),
+                    jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (13, 1)),
+                    jnp.zeros((13, 3)), jnp.zeros((13, 3)))
+    assert float(balance_error(ref, ref)) == pytest.approx(0.0, abs=2e-3)
+    # Pelvis and head 0.3 m lower, the pelvis tipped 90 degrees about x: up axes sqrt(2) apart.
+    tipped = jnp.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
+    sim = ref._replace(pos=ref.pos.at[(0, 2), 2].add(-0.3), rot=ref.rot.at[0].set(tipped))
+    assert float(balance_error(sim, ref)) == pytest.approx(0.3 + np.sqrt(2), abs=1e-3)
+    # Other links and the heading do not count.
+    spun = ref._replace(pos=ref.pos.at[5].add(1.0), rot=ref.rot.at[0].set(yaw_quat(1.0)))
+    assert float(balance_error(spun, ref)) == pytest.approx(0.0, abs=2e-3)
 
 
 @pytest.fixture(scope="module")
@@ -135,13 +153,19 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
 
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
-                     checkpoint_every=1, warm_start_steps=3)
+                     checkpoint_every=1, warm_start_steps=3, balance_weight=1.0)
     train(config, TINY_SKILL, FAST_SIM, tmp_path, progress=False)
     resumed = train(replace(config, iterations=3), TINY_SKILL, FAST_SIM, tmp_path,
                     progress=False)
     assert resumed.iteration == 3
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [1, 2, 3]
-    for name in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate",
-                 "grad_norm"):
+    for name in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "body_error_m",
+                 "replay_rate", "grad_norm"):
         assert all(np.isfinite(r[name]) for r in log), name
+    # The exported card's command reproduces the run's non-default settings.
+    export_checkpoint(tmp_path, tmp_path / "export", curve_png=tmp_path / "curve.png")
+    card = (tmp_path / "export" / "card.md").read_text()
+    assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
+    assert "--balance-weight 1 " in card and "--learning-rate" not in card
+    assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

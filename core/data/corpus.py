@@ -59,7 +59,10 @@ from core.rotations import (
     yaw_quat,
 )
 
-CORPUS_VERSION = 1
+# Bumped whenever the recipe (CONCEPTS, captions, composing) changes, which the cache's
+# config key does not see. 2: "stand" held for 1-6.5 s instead of 1-3 s, so that a plan of
+# a whole 196-frame window of standing still is in the training distribution.
+CORPUS_VERSION = 2
 SPLITS = ("train", "test")
 # How a concept's segment is cut from its clip.
 MODES = (
@@ -98,7 +101,7 @@ CONCEPTS: tuple[ConceptSpec, ...] = (
     ConceptSpec("walk", (("walk", ""), ("walker_forward", "")), "seconds", 1.2, 4.0,
                 straighten=True),
     ConceptSpec("run", (("run", ""),), "seconds", 0.8, 3.0, straighten=True),
-    ConceptSpec("stand", (("getup_facedown", ""), ("getup_faceup", "")), "hold", 1.0, 3.0),
+    ConceptSpec("stand", (("getup_facedown", ""), ("getup_faceup", "")), "hold", 1.0, 6.5),
     # 0.9-1.3 cycles of the gentler turning walks: 27 to 73 degrees.
     ConceptSpec("turn_gentle", (("walker_turn_left0", "left"), ("walker_turn_left1", "left"),
                                 ("walker_turn_right1", "right")), "cycles", 0.9, 1.3),

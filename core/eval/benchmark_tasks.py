@@ -43,6 +43,12 @@ from core.rotations import heading_angle
 WAYPOINT_TEXT = "a person walks forward"
 WAYPOINT_HALF_SIDE = 3.0  # [m] targets lie in [-3, 3]^2 around the start: a 6 m x 6 m square
 WAYPOINT_RADIUS = 0.5  # [m] success radius around the target
+# The planner checkpoint's travel checks (issue 4's tests, scored over many seeds in the bench):
+# walking moves the root more than TRAVEL_WALK_MIN in TRAVEL_FRAMES, standing less than
+# TRAVEL_STAND_MAX from where it started.
+TRAVEL_FRAMES = 180  # 6 s at 30 fps
+TRAVEL_WALK_MIN = 1.0  # [m]
+TRAVEL_STAND_MAX = 0.3  # [m]
 SCORE_NAMES = ("top1", "top2", "top3", "fid", "mm_dist", "diversity")
 
 
@@ -114,6 +120,13 @@ def peak_root_speed(q: np.ndarray, fps: float = FPS) -> np.ndarray:
     """Per plan q (N, T, 35), T >= 2: the largest planar root speed between frames [m/s]."""
     step = np.linalg.norm(np.diff(q[:, :, :2], axis=1), axis=-1)
     return step.max(axis=1) * fps
+
+
+def root_travel(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per plan q (N, T, 35): (net, farthest) planar distance [m] of the root from its first
+    frame, at the last frame and at the farthest one; each (N,)."""
+    offset = np.linalg.norm(q[:, :, :2] - q[:, :1, :2], axis=-1)
+    return offset[:, -1], offset.max(axis=1)
 
 
 def heading_alignment(q: np.ndarray, first: int, last: int) -> np.ndarray:

@@ -17,12 +17,17 @@ their Euler gimbal lock), so the same pose has many values. Instead, per frame (
              left out)
 
 Heading as the absolute yaw (cos, sin) rather than its per-frame change (HumanML3D / MDM
-use the rate): the root position is absolute too, so history and waypoint inpainting pin
-both directly, and errors in a predicted rate would integrate into a heading drift over the
-196 frames. (cos, sin) has no wrap-around and atan2 inverts it. On frames where the body's
-+x axis is near vertical (flips, rolls) any heading is ill-defined; `heading_angle` is used
+use the rate): history and waypoint inpainting pin it directly, and errors in a predicted
+rate would integrate into a heading drift over the 196 frames (the root position's steps
+do integrate; the planner's path loss keeps that drift small, core/planner/train.py).
+(cos, sin) has no wrap-around and atan2 inverts it. On frames where the body's +x axis is
+near vertical (flips, rolls) any heading is ill-defined; `heading_angle` is used
 anyway, as everywhere else in the project (corpus, tracker), and heading and tilt stay
 consistent with each other, so the map is still exactly invertible.
+
+The network itself may carry the root x, y as per-frame steps (`encode_root`, "steps"; the
+committed planner does); these absolute features stay the common currency: inpainting targets are
+written in them, the evaluator reads them, and `decode_root` brings a sample back to them.
 
 `q_from_features` reads the root and joint part only; link positions are ignored (tracker
 targets come from FK of the result, so bone lengths are always valid). Spherical joint
@@ -224,6 +229,59 @@ def align_hinges(q: Array, reference: Array) -> Array:
     xp = xp_of(q, reference)
     turns = xp.round((reference[..., None, 7:] - q[..., :1, 7:]) / (2 * math.pi))
     return xp.concatenate([q[..., :7], q[..., 7:] + 2 * math.pi * turns], axis=-1)
+
+
+# How the planner itself carries the root x, y (features 0:2; `encode_root`):
+# "positions" as above, or "steps": per-frame displacements in the canonical frame.
+ROOT_ENCODINGS = ("positions", "steps")
+
+
+def _check_encoding(encoding: str) -> None:
+    if encoding not in ROOT_ENCODINGS:
+        raise ValueError(f"root encoding must be one of {ROOT_ENCODINGS}, got {encoding!r}")
+
+
+def encode_root(features: Array, encoding: str) -> Array:
+    """Features (..., T, F) with the root x, y re-encoded for the planner.
+
+    "steps": frame t carries xy_t - xy_{t-1} [m], frame 0 its position (the origin for a
+    canonical sequence), so `decode_root` (a cumulative sum) inverts it exactly. Why: with
+    absolute positions (std 1.8 m over the corpus) "not moving" is a different value at
+    every frame for the network to hit, and the committed positions planner stood still
+    only to 0.7-0.85 m (docs/planner.md); as steps it is one value, zero, at every frame,
+    as in HumanML3D's root velocities. The steps stay in the canonical frame rather than
+    the heading frame so that a pinned root path is still a linear, inpaintable function
+    of the features. "positions": unchanged.
+    """
+    _check_encoding(encoding)
+    if encoding == "positions":
+        return features
+    xp = xp_of(features)
+    xy = features[..., ROOT_XY]
+    steps = xp.concatenate([xy[..., :1, :], xp.diff(xy, axis=-2)], axis=-2)
+    return xp.concatenate([steps, features[..., ROOT_XY.stop:]], axis=-1)
+
+
+def decode_root(features: Array, encoding: str) -> Array:
+    """The inverse of `encode_root`: features (..., T, F) with absolute root x, y."""
+    _check_encoding(encoding)
+    if encoding == "positions":
+        return features
+    xp = xp_of(features)
+    xy = xp.cumsum(features[..., ROOT_XY], axis=-2)
+    return xp.concatenate([xy, features[..., ROOT_XY.stop:]], axis=-1)
+
+
+def encode_root_known(known: Array, encoding: str) -> Array:
+    """Which entries of `encode_root(features)` a mask (..., T, F) over features fixes: a
+    step is known where both of its frames' positions are (frame 0: its own position)."""
+    _check_encoding(encoding)
+    if encoding == "positions":
+        return known
+    xp = xp_of(known)
+    xy = known[..., ROOT_XY]
+    steps = xp.concatenate([xy[..., :1, :], xy[..., 1:, :] & xy[..., :-1, :]], axis=-2)
+    return xp.concatenate([steps, known[..., ROOT_XY.stop:]], axis=-1)
 
 
 @dataclass(frozen=True)

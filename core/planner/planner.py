@@ -44,6 +44,9 @@ from core.planner.features import (
     FeatureStats,
     align_hinges,
     canonicalize,
+    decode_root,
+    encode_root,
+    encode_root_known,
     features_from_q,
     q_from_features,
 )
@@ -107,8 +110,11 @@ class Planner:
 
     def __init__(self, config: DenoiserConfig, schedule_config: ScheduleConfig, params: Any,
                  stats: FeatureStats, encoder: TextEncoder | None = None,
-                 info: dict[str, Any] | None = None) -> None:
+                 info: dict[str, Any] | None = None, root_encoding: str = "steps") -> None:
+        """root_encoding: how the network carries the root x, y (`encode_root`); `stats`
+        are of features in that encoding."""
         self.config = config
+        self.root_encoding = root_encoding
         self.schedule = Schedule.from_config(schedule_config)
         self.params = params
         self.stats = stats
@@ -130,7 +136,8 @@ class Planner:
         tensors = load_tensors(directory / "params.safetensors")
         params = jax.tree_util.tree_map(jnp.asarray, {"params": tensors["params"]})
         return cls(DenoiserConfig(**info["model"]), ScheduleConfig(**info["schedule"]), params,
-                   FeatureStats.from_tensors(tensors["feature_stats"]), encoder, info)
+                   FeatureStats.from_tensors(tensors["feature_stats"]), encoder, info,
+                   info["features"]["root_encoding"])
 
     def warm_up(self, ddim_steps: int = 50, batch: int = 1) -> float:
         """Compile `plan` for this step count and batch size; returns the seconds it took."""
@@ -176,7 +183,7 @@ class Planner:
                               jnp.asarray(frame_mask), jnp.asarray(known), jnp.asarray(raw),
                               jnp.asarray(release), key,
                               jnp.asarray(guidance_scales(batch, guidance, waypoint)),
-                              num_steps=ddim_steps)
+                              root_encoding=self.root_encoding, num_steps=ddim_steps)
         q = np.asarray(q)[:, :lengths.max()]
         features = np.asarray(features)[:, :lengths.max()]
         if hist is not None:
@@ -279,12 +286,16 @@ def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
     return known, raw, frame, hist, release
 
 
-@partial(jax.jit, static_argnames=("model", "num_steps"))
+@partial(jax.jit, static_argnames=("model", "root_encoding", "num_steps"))
 def _sample(model: Denoiser, schedule: Schedule, params: Any, mean: jax.Array, std: jax.Array,
             tokens: jax.Array, token_mask: jax.Array, frame_mask: jax.Array, known: jax.Array,
             raw: jax.Array, release: jax.Array, key: jax.Array, guidance: jax.Array,
-            num_steps: int) -> tuple[jax.Array, jax.Array]:
+            root_encoding: str, num_steps: int) -> tuple[jax.Array, jax.Array]:
     """Guided DDIM sampling; returns q (B, T, 35) and raw features (B, T, F), padded to T.
+
+    known, raw (absolute root x, y) are re-encoded into the network's `root_encoding` for the
+    sampler, and restored in absolute units at the end, so pinned positions come back
+    exactly (a cumulative sum of float32 steps would not).
 
     The text layers run once: the conditional and the null contexts are computed up front
     and the guided batch of 2B selects between them by `drop_cond`.
@@ -301,9 +312,11 @@ def _sample(model: Denoiser, schedule: Schedule, params: Any, mean: jax.Array, s
             text, null)
         return model.apply(params, x_t, t, context, mask, method=Denoiser.denoise)
 
-    inpaint = Inpainting(known, (raw - mean) / std, release)
+    inpaint = Inpainting(encode_root_known(known, root_encoding),
+                         (encode_root(raw, root_encoding) - mean) / std, release)
     guided = classifier_free_guidance(x0_fn, guidance)
     x = ddim_sample(schedule, guided, key, known.shape, (text, null, frame_mask),
                     num_steps=num_steps, frame_mask=frame_mask, inpaint=inpaint)
-    features = jnp.where(jnp.logical_and(known, release <= 0), raw, x * std + mean)
+    features = decode_root(x * std + mean, root_encoding)
+    features = jnp.where(jnp.logical_and(known, release <= 0), raw, features)
     return q_from_features(features), features

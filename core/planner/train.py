@@ -41,8 +41,11 @@ from core.planner.features import (
     FEATURE_SIZE,
     FEATURES_VERSION,
     LAYOUT,
+    ROOT_ENCODINGS,
+    ROOT_XY,
     FeatureStats,
     canonicalize,
+    encode_root,
     features_from_q,
 )
 from core.planner.model import Denoiser, DenoiserConfig, count_params, init_params
@@ -68,6 +71,8 @@ class TrainConfig:
     grad_clip: float = 1.0  # global-norm clipping
     cond_drop: float = 0.1  # fraction of samples trained without text (paper: ~10%)
     root_weight: float = 1.0  # loss weight of the root x, y and heading features (see loss)
+    root_encoding: str = "steps"  # root x, y as "steps" or "positions" (features.encode_root)
+    path_weight: float = 0.0  # with steps: loss weight of the integrated root path [1/m^2]
     ema_decay: float = 0.999  # EMA of the weights; ramped up as (1 + n) / (10 + n) early on
     std_floor: float = 1e-2  # lower bound on a feature's std for normalisation
     val_pairs: int = 64  # held-out (test split) pairs for the periodic validation loss
@@ -93,13 +98,15 @@ def sequence_features(q: np.ndarray) -> np.ndarray:
 
 
 def run_feature_stats(run_dir: Path, pairs: Sequence[tuple[np.ndarray, str]],
-                      std_floor: float) -> FeatureStats:
-    """Feature statistics of a run: computed from `pairs` and saved on the first start, read
-    back when resuming (so a resumed run keeps its normalisation)."""
+                      std_floor: float, root_encoding: str = "positions") -> FeatureStats:
+    """Feature statistics of a run (root x, y in `root_encoding`): computed from `pairs` and
+    saved on the first start, read back when resuming (so a resumed run keeps its
+    normalisation)."""
     path = run_dir / "feature_stats.safetensors"
     if path.exists():
         return FeatureStats.from_tensors(load_tensors(path))
-    stats = FeatureStats.from_sequences([sequence_features(q) for q, _ in pairs], std_floor)
+    stats = FeatureStats.from_sequences(
+        [encode_root(sequence_features(q), root_encoding) for q, _ in pairs], std_floor)
     save_tensors(path, stats.tensors())
     return stats
 
@@ -129,15 +136,16 @@ def caption_features(encoder: TextEncoder, captions: Sequence[str], length: int,
 
 def prepare_data(pairs: Sequence[tuple[np.ndarray, str]], stats: FeatureStats,
                  config: DenoiserConfig, encoder: TextEncoder,
-                 cache_dir: Path | None) -> PlannerData:
-    """PlannerData of (q (T_i, 35), caption) pairs, T_i <= max_frames."""
+                 cache_dir: Path | None, root_encoding: str = "positions") -> PlannerData:
+    """PlannerData of (q (T_i, 35), caption) pairs, T_i <= max_frames, the root x, y in
+    `root_encoding` (the evaluator reads positions)."""
     frames = config.max_frames
     features = np.zeros((len(pairs), frames, FEATURE_SIZE), np.float32)
     lengths = np.zeros(len(pairs), np.int32)
     for i, (q, _) in enumerate(pairs):
         if not 1 <= len(q) <= frames:
             raise ValueError(f"pair {i} has {len(q)} frames, expected 1..{frames}")
-        features[i, :len(q)] = stats.normalize(sequence_features(q))
+        features[i, :len(q)] = stats.normalize(encode_root(sequence_features(q), root_encoding))
         lengths[i] = len(q)
     captions = sorted({caption for _, caption in pairs})
     row = {caption: i for i, caption in enumerate(captions)}
@@ -175,11 +183,37 @@ def masked_mse(prediction: jax.Array, target: jax.Array, frame_mask: jax.Array,
     return error.sum() / count
 
 
+class PathTerm(NamedTuple):
+    """The integrated-path loss term of a steps-encoded planner (`root_path_error`)."""
+
+    weight: float  # [1/m^2]
+    mean: jax.Array  # (2,) [m] the root steps' normalisation
+    std: jax.Array  # (2,) [m]
+
+
+def root_path_error(prediction: jax.Array, target: jax.Array, frame_mask: jax.Array,
+                    term: PathTerm) -> jax.Array:
+    """Mean squared distance [m^2] between the root paths (cumulative sums) of predicted and
+    true normalised steps (B, T, F), over the valid frames (B, T).
+
+    Why: per-frame step errors that the x0 MSE finds small add up along the sequence; a
+    steps planner trained on the MSE alone let "stands still" drift 0.3-0.6 m in 6 s
+    (docs/planner.md). This term charges the drift itself, like MDM's geometric losses.
+    """
+    def path(x: jax.Array) -> jax.Array:
+        steps = jnp.where(frame_mask[..., None], x[..., ROOT_XY] * term.std + term.mean, 0.0)
+        return jnp.cumsum(steps, axis=1)
+
+    error = jnp.where(frame_mask[..., None], (path(prediction) - path(target)) ** 2, 0.0)
+    return error.sum() / jnp.maximum(2.0 * frame_mask.sum(), 1e-6)
+
+
 def diffusion_loss(model: Denoiser, schedule: Schedule, params: Any, data: PlannerData,
                    index: jax.Array, key: jax.Array, cond_drop: float,
-                   weights: jax.Array | None = None) -> jax.Array:
+                   weights: jax.Array | None = None, path: PathTerm | None = None) -> jax.Array:
     """x0 MSE of the pairs `index` (B,) at random timesteps, text dropped at `cond_drop`,
-    features weighted by `weights` (F,) (`feature_weights`; None: unweighted)."""
+    features weighted by `weights` (F,) (`feature_weights`; None: unweighted), plus
+    `path.weight` x `root_path_error` when `path` is given."""
     t_key, noise_key, drop_key = jax.random.split(key, 3)
     x0 = data.features[index]
     frame_mask = jnp.arange(x0.shape[1]) < data.lengths[index][:, None]
@@ -190,7 +224,10 @@ def diffusion_loss(model: Denoiser, schedule: Schedule, params: Any, data: Plann
     text = data.text_index[index]
     prediction = model.apply(params, x_t, t, data.tokens[text].astype(jnp.float32),
                              data.token_mask[text], frame_mask, drop)
-    return masked_mse(prediction, x0, frame_mask, weights)
+    loss = masked_mse(prediction, x0, frame_mask, weights)
+    if path is not None:
+        loss = loss + path.weight * root_path_error(prediction, x0, frame_mask, path)
+    return loss
 
 
 class TrainState(NamedTuple):
@@ -209,17 +246,23 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def make_update(config: TrainConfig, model: Denoiser, schedule: Schedule,
-                optimizer: optax.GradientTransformation):
+                optimizer: optax.GradientTransformation, stats: FeatureStats):
     """update(params, ema, opt_state, iteration, data, key) -> (params, ema, opt_state,
-    loss, grad_norm), jit-compiled."""
+    loss, grad_norm), jit-compiled. `stats` normalise the training features."""
     weights = jnp.asarray(feature_weights(config.root_weight))
+    path = None
+    if config.path_weight > 0:
+        if config.root_encoding != "steps":
+            raise ValueError("path_weight needs root_encoding 'steps'")
+        path = PathTerm(config.path_weight, jnp.asarray(stats.mean[ROOT_XY]),
+                        jnp.asarray(stats.std[ROOT_XY]))
 
     @jax.jit
     def update(params, ema, opt_state, iteration, data, key):
         index_key, loss_key = jax.random.split(key)
         index = jax.random.randint(index_key, (config.batch,), 0, data.lengths.shape[0])
         loss, grads = jax.value_and_grad(diffusion_loss, argnums=2)(
-            model, schedule, params, data, index, loss_key, config.cond_drop, weights)
+            model, schedule, params, data, index, loss_key, config.cond_drop, weights, path)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         decay = jnp.minimum(config.ema_decay, (1.0 + iteration) / (10.0 + iteration))
@@ -284,35 +327,43 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
           pairs: Sequence[tuple[np.ndarray, str]] | None = None,
           val_pairs: Sequence[tuple[np.ndarray, str]] = (), data_hash: str = "custom",
           encoder: TextEncoder | None = None, cache_dir: Path | None = None,
-          progress: bool = True) -> TrainState:
+          init_from: Path | None = None, progress: bool = True) -> TrainState:
     """Run (or resume) training in `run_dir`; returns the final state.
 
     pairs: (q (T, 35), caption) training pairs; None loads the corpus (train split, with
     `config.val_pairs` test pairs for validation and the corpus hash as `data_hash`).
     cache_dir: where caption features are cached (None with the corpus: the default cache).
+    init_from: a planner checkpoint directory whose weights a new run starts from (same
+    network shape; ignored when resuming): fine-tuning, e.g. into another root encoding.
     """
     schedule_config = schedule_config or ScheduleConfig()
     if pairs is None:
         pairs, val_pairs, data_hash = corpus_pairs(config.val_pairs, config.seed)
         cache_dir = cache_dir or default_cache_dir()
     encoder = encoder or TextEncoder()
-    stats = run_feature_stats(run_dir, pairs, config.std_floor)
-    data = prepare_data(pairs, stats, model_config, encoder, cache_dir)
+    stats = run_feature_stats(run_dir, pairs, config.std_floor, config.root_encoding)
+    data = prepare_data(pairs, stats, model_config, encoder, cache_dir, config.root_encoding)
     val = None
     if val_pairs:
-        val_data = prepare_data(val_pairs, stats, model_config, encoder, cache_dir)
+        val_data = prepare_data(val_pairs, stats, model_config, encoder, cache_dir,
+                                config.root_encoding)
         val = make_validation(Denoiser(model_config), Schedule.from_config(schedule_config),
                               val_data, config.seed + 2)
     model = Denoiser(model_config)
     schedule = Schedule.from_config(schedule_config)
     optimizer = make_optimizer(config)
-    update = make_update(config, model, schedule, optimizer)
+    update = make_update(config, model, schedule, optimizer, stats)
     params = init_params(model_config, jax.random.PRNGKey(config.seed))
+    previous = load_json(run_dir / "progress.json") if (run_dir / "progress.json").exists() \
+        else {}
+    initial = previous.get("init_from")
+    if init_from is not None and not previous:
+        params = checkpoint_params(init_from, params)
+        initial = {"checkpoint": str(init_from),
+                   "iterations": load_json(init_from / "config.json")["iterations"]}
     state = TrainState(params, params, optimizer.init(params), 0,
                        jax.random.PRNGKey(config.seed + 1))
     state = load_run(run_dir, state) or state
-    previous = load_json(run_dir / "progress.json") if (run_dir / "progress.json").exists() \
-        else {}
     # A run continued with another root weight (e.g. fine-tuning) records from when each held.
     # (A run saved before the weight existed trained with 1.)
     earlier = previous["train"].get("root_weight", 1.0) if previous else config.root_weight
@@ -322,7 +373,7 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
     run_info = {"phases": phases, "train": asdict(config), "model": asdict(model_config),
                 "schedule": asdict(schedule_config), "data_hash": data_hash,
                 "train_pairs": len(pairs), "val_pairs": len(val_pairs),
-                "params_count": count_params(params)}
+                "params_count": count_params(params), "init_from": initial}
 
     def step(params, ema, opt_state, iteration, key):
         params, ema, opt_state, loss, grad_norm = update(params, ema, opt_state, iteration,
@@ -333,6 +384,16 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
                     checkpoint_every=config.checkpoint_every, val_every=config.val_every,
                     validate=None if val is None else lambda ema: {"val_loss": float(val(ema))},
                     desc="planner", shown=("loss", "val_loss"), progress=progress)
+
+
+def checkpoint_params(directory: Path, like: Any) -> Any:
+    """The weights {"params": ...} of the planner checkpoint in `directory`, checked against
+    the shapes of `like` (a network of another shape cannot be fine-tuned from it)."""
+    loaded = {"params": load_tensors(directory / "params.safetensors")["params"]}
+    shapes = jax.tree_util.tree_map(np.shape, like)
+    if jax.tree_util.tree_map(np.shape, loaded) != shapes:
+        raise ValueError(f"{directory}: its network has another shape than this run's")
+    return jax.tree_util.tree_map(jnp.asarray, loaded)
 
 
 StepFn = Callable[[Any, Any, Any, int, jax.Array], tuple[Any, Any, Any, dict[str, float]]]
@@ -419,6 +480,23 @@ def export_ema_weights(run_dir: Path, out_dir: Path) -> tuple[dict[str, Any], li
     return progress, [r for r in read_log(run_dir) if r["iteration"] <= iteration]
 
 
+def checkpoint_lineage(initial: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The planner checkpoints a run was fine-tuned from, earliest first: per stage its
+    directory, the command(s) of its card, iterations, optimiser seconds and corpus hash.
+    Read from each stage's config.json and card.md, so a committed checkpoint keeps its
+    history when the run directories are gone."""
+    if not initial:
+        return []
+    directory = Path(initial["checkpoint"])
+    stage = load_json(directory / "config.json")
+    command = next(line for line in (directory / "card.md").read_text().splitlines()
+                   if line.startswith("- Command")).split(": ", 1)[1]
+    return [*(stage.get("lineage") or checkpoint_lineage(stage.get("init_from"))),
+            {"checkpoint": str(directory), "commands": command,
+             "iterations": stage["iterations"], "wall_seconds": stage["wall_seconds"],
+             "corpus_hash": stage["corpus_hash"]}]
+
+
 def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG) -> None:
     """Write params.safetensors (EMA weights + feature statistics), config.json and card.md
     for the run's latest state, and the training curve to `curve_png`."""
@@ -434,7 +512,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
         "schedule": progress["schedule"],
         "sampler": asdict(SamplerConfig()),
         "features": {"version": FEATURES_VERSION, "size": FEATURE_SIZE,
-                     "layout": {k: [s.start, s.stop] for k, s in LAYOUT.items()}},
+                     "layout": {k: [s.start, s.stop] for k, s in LAYOUT.items()},
+                     "root_encoding": progress["train"]["root_encoding"]},
         "text_encoder": TEXT_ENCODER_ID,
         "corpus_hash": progress["data_hash"],
         "train": progress["train"],
@@ -444,12 +523,20 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
         "wall_seconds": wall,
         "final_loss_last_100": final_loss,
         "final_val_loss": vals[-1] if vals else None,
+        "init_from": progress.get("init_from"),
+        "lineage": checkpoint_lineage(progress.get("init_from")),
     }
     save_json(out_dir / "config.json", info)
     plot_curve(log, curve_png)
     model = progress["model"]
     phases = progress.get("phases") or [{"from_iteration": 0, "root_weight": 1.0}]
     ends = [phase["from_iteration"] for phase in phases[1:]] + [iteration]
+    initial = progress.get("init_from")
+    start_flag = f" --init-from {initial['checkpoint']}" if initial else ""
+    train_config = progress["train"]
+    path_flag = (f" --root-encoding {train_config['root_encoding']}"
+                 + (f" --path-weight {train_config['path_weight']:g}"
+                    if train_config.get("path_weight") else ""))
     card = [
         "# Diffusion planner checkpoint",
         "",
@@ -458,14 +545,28 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
         "",
         "- Command" + ("s, in order" if len(phases) > 1 else "") + ": " + "; ".join(
             f"`.venv/bin/python -m core.planner.train --iterations {end} --run-dir {run_dir}"
+            + (start_flag if index == 0 else "")
             + (f" --root-weight {phase['root_weight']:g}" if phase["root_weight"] != 1 else "")
+            + (path_flag if index == 0 else "")
             + (f" --export {out_dir}`" if end == iteration else "`")
-            for phase, end in zip(phases, ends, strict=True)),
+            for index, (phase, end) in enumerate(zip(phases, ends, strict=True))),
+        *([f"- Initialised from the planner in `{initial['checkpoint']}` ({initial['iterations']}"
+           " iterations), fine-tuned here. How that one was made, earliest stage first:"]
+          if initial else []),
+        *[f"  - `{stage['checkpoint']}`: {stage['commands']} ({stage['iterations']} "
+          f"iterations, {stage['wall_seconds'] / 3600:.2f} h, corpus {stage['corpus_hash']})"
+          for stage in info["lineage"]],
+        f"- Root x, y encoded as {progress['train']['root_encoding']} "
+        "(`core.planner.features.encode_root`)"
+        + (f"; integrated root path loss weight {progress['train']['path_weight']:g} "
+           "(`root_path_error`)" if progress["train"].get("path_weight") else ""),
         "- Root-trajectory loss weight (`feature_weights`): " + ", ".join(
             f"{phase['root_weight']:g} from iteration {phase['from_iteration']}"
             for phase in phases) + "; the held-out loss is always unweighted",
         f"- Iterations: {iteration} at batch {progress['train']['batch']}; optimiser time "
-        f"{wall / 3600:.2f} h on the 2-core development CPU (sum of per-iteration times)",
+        f"{wall / 3600:.2f} h on the 2-core development CPU (sum of per-iteration times)"
+        + (f"; {(wall + sum(st['wall_seconds'] for st in info['lineage'])) / 3600:.2f} h "
+           "with the stages before it" if info["lineage"] else ""),
         f"- Data: text-motion corpus {progress['data_hash']}, {progress['train_pairs']} train "
         "pairs; features normalised by train-split statistics (in params.safetensors)",
         f"- Network: {progress['params_count'] / 1e6:.2f} M parameters; latent "
@@ -493,21 +594,32 @@ def main(argv: list[str] | None = None) -> None:
                         help="loss weight of the root trajectory features (default "
                              f"{TrainConfig.root_weight}; given when resuming, it changes "
                              "the run's weight from its current iteration on)")
+    parser.add_argument("--root-encoding", choices=ROOT_ENCODINGS,
+                        default=TrainConfig.root_encoding,
+                        help="root x, y as per-frame steps or absolute positions (new runs)")
+    parser.add_argument("--path-weight", type=float, default=TrainConfig.path_weight,
+                        help="with steps: weight of the integrated root path loss (new runs)")
+    parser.add_argument("--init-from", type=Path, default=None,
+                        help="a planner checkpoint directory a new run starts from")
     parser.add_argument("--export", type=Path, default=None,
                         help="after training, write the checkpoint directory here")
     args = parser.parse_args(argv)
     weight = {} if args.root_weight is None else {"root_weight": args.root_weight}
-    config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch, **weight)
+    config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
+                     root_encoding=args.root_encoding, path_weight=args.path_weight, **weight)
     model_config = DenoiserConfig()
     schedule_config = ScheduleConfig()
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
-        config = replace(TrainConfig(**data["train"]), iterations=args.iterations, **weight)
+        # Runs saved before the root encoding was an option trained on positions.
+        saved_train = {"root_encoding": "positions", "path_weight": 0.0, **data["train"]}
+        config = replace(TrainConfig(**saved_train), iterations=args.iterations, **weight)
         model_config = DenoiserConfig(**data["model"])
         schedule_config = ScheduleConfig(**data["schedule"])
     start = time.perf_counter()
-    state = train(config, model_config, args.run_dir, schedule_config=schedule_config)
+    state = train(config, model_config, args.run_dir, schedule_config=schedule_config,
+                  init_from=args.init_from)
     print(f"trained to iteration {state.iteration} in {time.perf_counter() - start:.0f} s")
     if args.export is not None:
         export_checkpoint(args.run_dir, args.export)

@@ -18,6 +18,7 @@ from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.sim.simulator import SimConfig
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
+from core.skills.train import TrainConfig
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "tracker"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
@@ -80,6 +81,23 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
     plt.close(fig)
 
 
+# Training settings that `core.skills.train` takes as flags, by their TrainConfig names.
+TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
+               "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
+               "replay_threshold_m": "--replay-threshold"}
+
+
+def command_flags(progress: dict) -> str:
+    """The flags that reproduce a run's settings where they differ from the defaults, and the
+    checkpoint it was started from (" --init-from DIR"), for the card's command line."""
+    defaults = TrainConfig()
+    flags = [f" {flag} {progress['train'][name]:g}" for name, flag in TRAIN_FLAGS.items()
+             if name in progress["train"] and progress["train"][name] != getattr(defaults, name)]
+    if progress.get("init_from"):
+        flags.append(f" --init-from {progress['init_from']}")
+    return "".join(flags)
+
+
 def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
                       curve_png: Path = CURVE_PNG) -> None:
     """Write params.safetensors, config.json and card.md for the run's latest state."""
@@ -98,7 +116,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
     log = [latest[i] for i in sorted(latest) if i <= progress["iteration"]]
     tail = log[-50:]
     final = {k: float(np.mean([r[k] for r in tail]))
-             for k in ("loss", "pos", "rot", "vel", "ang", "kl", "body_error_m", "replay_rate")}
+             for k in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "body_error_m",
+                       "replay_rate") if all(k in r for r in tail)}
     # A run continued from an exported checkpoint carries the wall time spent before it.
     wall = (float(sum(r["seconds"] for r in log)) + progress.get("earlier_wall_seconds", 0.0)
             + (progress.get("warm_start_seconds") or 0.0))
@@ -111,7 +130,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         "Skill CVAE (core/skills/model.py) trained through Brax by core/skills/train.py.",
         "",
         f"- Command: `.venv/bin/python -m core.skills.train --iterations "
-        f"{progress['iteration']} --run-dir {run_dir} --export {out_dir}`",
+        f"{progress['iteration']} --run-dir {run_dir}{command_flags(progress)} "
+        f"--export {out_dir}`",
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
         "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
         f"- Warm start (core/skills/warm_start.py): {progress['train'].get('warm_start_steps', 0)}"

@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from core.checkpoint import load_json, save_json
 from core.data.library import load_library
-from core.rotations import rotation_6d
+from core.rotations import quat_rotate, rotation_6d
+from core.sim.falls import HEAD
 from core.sim.simulator import SimConfig, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState
@@ -56,6 +57,7 @@ class TrainConfig:
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
     ang_weight: float = 0.02  # body angular velocity term (0.02)
+    balance_weight: float = 0.0  # root and head height + root up-axis term (balance_error)
     checkpoint_every: int = 25  # save resumable state this often [iterations]
     warm_start_steps: int = 3000  # supervised PD feed-forward fit before physics (warm_start)
     seed: int = 0
@@ -68,6 +70,7 @@ class Metrics(NamedTuple):
     vel: jax.Array
     ang: jax.Array
     kl: jax.Array
+    balance: jax.Array
     body_error_m: jax.Array
     replay_rate: jax.Array
 
@@ -81,6 +84,21 @@ def tracking_terms(sim: LinkState, ref: LinkState) -> tuple[jax.Array, ...]:
     """Per-step errors: positions, 6D rotations, velocities, angular velocities (world)."""
     return (_rms(sim.pos, ref.pos), _rms(rotation_6d(sim.rot), rotation_6d(ref.rot)),
             _rms(sim.vel, ref.vel), _rms(sim.ang, ref.ang))
+
+
+def balance_error(sim: LinkState, ref: LinkState) -> jax.Array:
+    """Per-step balance error: mean |height error| [m] of the pelvis and the head, plus the
+    distance between the simulated and reference pelvis up axes (0..2).
+
+    The tracking terms average over 13 links, so the pelvis and head, whose dropping is a
+    fall (core/sim/falls.py), weigh 2/13 of the position term; this term says "stay up"
+    directly, so the gradient of a window that starts to tip over points back up.
+    """
+    heights = jnp.abs(sim.pos[(0, HEAD), 2] - ref.pos[(0, HEAD), 2]).mean()
+    up = jnp.array([0.0, 0.0, 1.0])
+    tilt = jnp.sqrt(jnp.sum((quat_rotate(sim.rot[0], up) - quat_rotate(ref.rot[0], up)) ** 2)
+                    + 1e-6)
+    return heights + tilt
 
 
 def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
@@ -109,8 +127,10 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             sim = sim_link_state(state)
             terms = tracking_terms(sim, target)
             error = mean_body_error(sim, target)
+            balance = balance_error(sim, target)
             loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
-                    + config.vel_weight * terms[2] + config.ang_weight * terms[3])
+                    + config.vel_weight * terms[2] + config.ang_weight * terms[3]
+                    + config.balance_weight * balance)
             # Demo replay: far off the reference, restart from it (no gradient through it).
             reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
             ref_state = jax.lax.stop_gradient(init(sim_config, sys, q[t + 1], qd[t + 1]))
@@ -118,15 +138,15 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             # Truncated back-propagation through time.
             cut = (t + 1) % config.truncate_every == 0
             state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
-            return (state, key), (loss, *terms, info.kl, error, reset)
+            return (state, key), (loss, *terms, info.kl, balance, error, reset)
 
         # Rematerialise each control step in the backward pass: less memory traffic, and
         # measured faster on this CPU than storing every substep's residuals.
-        _, (loss, pos, rot, vel, ang, kl, error, reset) = jax.lax.scan(
+        _, (loss, pos, rot, vel, ang, kl, balance, error, reset) = jax.lax.scan(
             jax.checkpoint(step), (state, key), jnp.arange(config.window))
         total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl) / skill.latent
         metrics = Metrics(total, pos.mean(), rot.mean(), vel.mean(), ang.mean(), kl.mean(),
-                          error.mean(), reset.mean())
+                          balance.mean(), error.mean(), reset.mean())
         return total, metrics
 
     return rollout_loss
@@ -221,12 +241,13 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     state = TrainState(params, optimizer.init(params), first_iteration,
                        jax.random.PRNGKey(config.seed + 1 + first_iteration))
     configs = {"train": asdict(config), "skill": asdict(skill), "sim": asdict(sim_config),
-               "library_hash": library.content_hash()}
+               "library_hash": library.content_hash(),
+               "init_from": None if init_from is None else str(init_from)}
     resumed = load_run(run_dir, state)
     if resumed is not None:
         state = resumed
         saved = load_json(run_dir / "progress.json")
-        for name in ("warm_start_error_rad", "warm_start_seconds"):
+        for name in ("warm_start_error_rad", "warm_start_seconds", "init_from"):
             configs[name] = saved.get(name)
     elif init_from is None and config.warm_start_steps > 0:
         begin = time.perf_counter()
@@ -272,6 +293,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=int, default=TrainConfig.window)
     parser.add_argument("--truncate-every", type=int, default=TrainConfig.truncate_every)
     parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    parser.add_argument("--balance-weight", type=float, default=TrainConfig.balance_weight)
+    parser.add_argument("--replay-threshold", type=float,
+                        default=TrainConfig.replay_threshold_m,
+                        help="demo replay resets a window past this mean body error [m]")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
     parser.add_argument("--init-from", type=Path, default=None,
@@ -282,13 +307,16 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
-                     learning_rate=args.learning_rate)
+                     learning_rate=args.learning_rate, balance_weight=args.balance_weight,
+                     replay_threshold_m=args.replay_threshold)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden))
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
-        config = replace(TrainConfig(**data["train"]), iterations=args.iterations)
+        # Runs saved before the balance term existed trained without it.
+        saved_train = {"balance_weight": 0.0, **data["train"]}
+        config = replace(TrainConfig(**saved_train), iterations=args.iterations)
         skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
         sim_config = SimConfig(**data["sim"])
     start = time.perf_counter()
