@@ -18,7 +18,6 @@ from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.sim.simulator import SimConfig
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
-from core.skills.train import TrainConfig
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "tracker"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
@@ -90,6 +89,10 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
 def command_flags(progress: dict) -> str:
     """The flags that reproduce a run's settings where they differ from the defaults, and the
     checkpoint it was started from (" --init-from DIR"), for the card's command line."""
+    # Imported here: the server loads this module for `load_tracker`, and the training
+    # module (library, warm start, optimiser) is only needed when exporting.
+    from core.skills.train import TrainConfig
+
     defaults = TrainConfig()
     flags = [f" {flag} {progress['train'][name]:g}" for name, flag in TRAIN_FLAGS.items()
              if name in progress["train"] and progress["train"][name] != getattr(defaults, name)]
