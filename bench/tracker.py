@@ -38,8 +38,9 @@ def main() -> None:
     runs = 2 if args.quick else args.perturbed_runs
 
     def show(name, r):
+        fall = f"fell at {r['first_fall_s']:.2f} s" if r["fell"] else "no fall"
         print(f"{name:28s} mean {r['mean_error_m']:.3f} m  max {r['max_error_m']:.3f} m  "
-              f"fell {r['fell']}", flush=True)
+              f"{fall}", flush=True)
 
     plain = ClipEvaluator(tracker)
     per_clip = {}

@@ -100,3 +100,24 @@ def test_fall_rule():
     crawling_reference[SKELETON.index("head"), 2] = 0.45
     assert not has_fallen(lying, crawling_reference)  # low on purpose
     assert has_fallen(lying, standing)
+
+
+def test_tracking_summary_times_the_first_fall_and_counts_blowups():
+    from core.skills.evaluate import tracking_summary
+
+    ref = np.zeros((90, 13, 3))
+    ref[:, SKELETON.index("head"), 2] = 1.45
+    sim = ref.copy()
+    sim[:, :, 0] += 0.03  # 3 cm off on every link
+    sim[45:, SKELETON.index("head"), 2] = 0.3  # head on the floor from frame 45 on
+    summary = tracking_summary(sim, ref)
+    assert summary["fell"] and summary["first_fall_s"] == pytest.approx(46 / 30)
+    assert summary["max_error_m"] > summary["mean_error_m"] > 0.03
+    upright = tracking_summary(ref + np.array([0.03, 0.0, 0.0]), ref)
+    assert not upright["fell"] and upright["first_fall_s"] is None
+    assert upright["mean_error_m"] == pytest.approx(0.03)
+    exploded = ref.copy()
+    exploded[10, 3, 1] = np.nan
+    blown = tracking_summary(exploded, ref)
+    assert blown["fell"] and blown["first_fall_s"] == pytest.approx(11 / 30)
+    assert np.isnan(blown["mean_error_m"])

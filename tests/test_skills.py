@@ -14,7 +14,7 @@ import pytest
 from core.checkpoint import load_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
-from core.sim.simulator import SimConfig, load_system
+from core.sim.simulator import SimConfig, humanoid_q, init, load_system
 from core.skills.checkpoint import export_checkpoint
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
@@ -23,6 +23,7 @@ from core.skills.train import (
     TrainConfig,
     balance_error,
     init_params,
+    make_lead_in,
     make_optimizer,
     make_rollout_loss,
     train,
@@ -133,6 +134,25 @@ def test_optimising_on_a_fixed_window_lowers_the_loss(rollout_setup):
     assert losses[-1] < 0.9 * losses[0]
 
 
+def test_lead_in_starts_the_window_at_the_frame_it_reached(library):
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    sys = load_system(FAST_SIM)
+    # Replay on every step (threshold below zero): whatever the policy does, the lead-in
+    # must end on the reference state of exactly frame start + steps.
+    config = replace(TrainConfig(), lead_in=5, replay_threshold_m=-1.0)
+    lead_in = jax.jit(make_lead_in(config, FAST_SIM, sys, SkillCVAE(TINY_SKILL), bank,
+                                   normalizer_from_bank(bank)))
+    params, start = init_params(TINY_SKILL, seed=0), jnp.asarray(5)
+    state0 = init(FAST_SIM, sys, bank.q[start], bank.qd[start])
+    drawn = set()
+    for seed in range(6):
+        state, steps = lead_in(params, jax.random.PRNGKey(seed), start, state0)
+        drawn.add(int(steps))
+        np.testing.assert_allclose(np.asarray(humanoid_q(state)),
+                                   np.asarray(bank.q[start + steps]), atol=1e-6)
+    assert len(drawn) > 2 and min(drawn) >= 0 and max(drawn) <= 5
+
+
 def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, rollout_setup):
     loss_fn, start = rollout_setup
     bank = build_bank(library, loop_seconds=3.0, names=("walk", "walk_mirror"))
@@ -144,19 +164,24 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
                               steps=300, batch=64, progress=False)
     assert last < 0.5 * first
     # Closed loop through the simulator: PD feed-forward beats "hold the current pose".
+    # Mean over initial-noise and skill samples: one sample's margin is noisy.
     rollout = jax.jit(loss_fn)
-    key, window = jax.random.PRNGKey(3), jnp.asarray(start)
-    error_init = float(rollout(params, key, window)[1].body_error_m)
-    error_fitted = float(rollout(fitted, key, window)[1].body_error_m)
+    window = jnp.asarray(start)
+
+    def error(p):
+        return np.mean([float(rollout(p, jax.random.PRNGKey(k), window)[1].body_error_m)
+                        for k in range(4)])
+
+    error_init, error_fitted = error(params), error(fitted)
     assert error_fitted < 0.8 * error_init
 
 
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
-                     checkpoint_every=1, warm_start_steps=3, balance_weight=1.0)
-    train(config, TINY_SKILL, FAST_SIM, tmp_path, progress=False)
-    resumed = train(replace(config, iterations=3), TINY_SKILL, FAST_SIM, tmp_path,
-                    progress=False)
+                     checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2)
+    skill = replace(TINY_SKILL, action_scale=1.5)
+    train(config, skill, FAST_SIM, tmp_path, progress=False)
+    resumed = train(replace(config, iterations=3), skill, FAST_SIM, tmp_path, progress=False)
     assert resumed.iteration == 3
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [1, 2, 3]
@@ -167,5 +192,6 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     export_checkpoint(tmp_path, tmp_path / "export", curve_png=tmp_path / "curve.png")
     card = (tmp_path / "export" / "card.md").read_text()
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
-    assert "--balance-weight 1 " in card and "--learning-rate" not in card
+    assert "--balance-weight 1 " in card and "--lead-in 2 --action-scale 1.5" in card
+    assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

@@ -83,7 +83,8 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 # Training settings that `core.skills.train` takes as flags, by their TrainConfig names.
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
-               "replay_threshold_m": "--replay-threshold"}
+               "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in"}
+SKILL_FLAGS = {"action_scale": "--action-scale"}
 
 
 def command_flags(progress: dict) -> str:
@@ -93,9 +94,11 @@ def command_flags(progress: dict) -> str:
     # module (library, warm start, optimiser) is only needed when exporting.
     from core.skills.train import TrainConfig
 
-    defaults = TrainConfig()
-    flags = [f" {flag} {progress['train'][name]:g}" for name, flag in TRAIN_FLAGS.items()
-             if name in progress["train"] and progress["train"][name] != getattr(defaults, name)]
+    flags = [f" {flag} {progress[group][name]:g}"
+             for group, table, defaults in (("train", TRAIN_FLAGS, TrainConfig()),
+                                            ("skill", SKILL_FLAGS, SkillConfig()))
+             for name, flag in table.items()
+             if name in progress[group] and progress[group][name] != getattr(defaults, name)]
     if progress.get("init_from"):
         flags.append(f" --init-from {progress['init_from']}")
     return "".join(flags)
@@ -137,15 +140,18 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"--export {out_dir}`",
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
         "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
-        f"- Warm start (core/skills/warm_start.py): {progress['train'].get('warm_start_steps', 0)}"
-        f" supervised steps, final RMS offset error {progress.get('warm_start_error_rad')} rad",
+        (f"- Started from the checkpoint {progress['init_from']} (its card: the warm start)"
+         if progress.get("init_from") else
+         f"- Warm start (core/skills/warm_start.py): {progress['train'].get('warm_start_steps', 0)}"
+         f" supervised steps, final RMS offset error {progress.get('warm_start_error_rad')} rad"),
         f"- Data: motion library hash {progress['library_hash']} (all 40 clips, mirrored "
         "included; loops extended to "
         f"{progress['train']['loop_seconds']:g} s)",
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
         f"per {progress['sim']['control_hz']:g} Hz control step",
         f"- Network: hidden {progress['skill']['hidden']}, latent {progress['skill']['latent']},"
-        f" KL weight {progress['skill']['kl_weight']}",
+        f" KL weight {progress['skill']['kl_weight']}, PD target offsets up to"
+        f" {progress['skill']['action_scale']:g} rad",
         "- Training metrics, mean of the last 50 iterations: "
         + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),
         "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`).",

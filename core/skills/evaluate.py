@@ -87,16 +87,26 @@ class ClipEvaluator:
         self.rollout = make_rollout(tracker, perturbation)
 
     def run(self, library: MotionLibrary, name: str, seed: int = 0) -> dict[str, float]:
-        """Mean and max body-position error [m] over the clip, and whether it fell."""
+        """Mean and max body-position error [m] over the clip, whether it fell and when
+        (first_fall_s [s] from the start, None when it did not)."""
         (q, qd, ref), own = reference(library, name, self.frames)
         pos = np.asarray(self.rollout(q[0], qd[0], ref, jax.random.PRNGKey(seed)))[: own - 1]
-        ref_pos = np.asarray(ref.links.pos[1:own])
-        error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
-        finite = bool(np.isfinite(pos).all())
-        fell = (not finite) or bool(np.any(np.asarray(has_fallen(pos, ref_pos))))
-        return {"mean_error_m": float(np.mean(error)) if finite else float("nan"),
-                "max_error_m": float(np.max(error)) if finite else float("nan"),
-                "fell": fell, "seconds": (own - 1) / 30.0}
+        return {**tracking_summary(pos, np.asarray(ref.links.pos[1:own])),
+                "seconds": (own - 1) / 30.0}
+
+
+def tracking_summary(pos: np.ndarray, ref_pos: np.ndarray, control_hz: float = 30.0
+                     ) -> dict[str, float | bool | None]:
+    """Errors and falls of a rollout: simulated and reference link positions (T, 13, 3) [m],
+    frame k being the state after k + 1 control steps. A non-finite frame counts as a fall."""
+    error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
+    finite = bool(np.isfinite(pos).all())
+    fallen = np.asarray(has_fallen(pos, ref_pos)) | ~np.isfinite(pos).all(axis=(-1, -2))
+    fell = bool(fallen.any())
+    return {"mean_error_m": float(np.mean(error)) if finite else float("nan"),
+            "max_error_m": float(np.max(error)) if finite else float("nan"),
+            "fell": fell,
+            "first_fall_s": float((np.argmax(fallen) + 1) / control_hz) if fell else None}
 
 
 def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,

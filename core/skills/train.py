@@ -3,10 +3,11 @@
     .venv/bin/python -m core.skills.train [--iterations N] [--run-dir runs/tracker] [--export]
 
 Each iteration rolls `batch` windows of reference motion (random clips, mirrored included,
-random start frames, small initial-state noise) through the closed loop of `tracker.track`,
-with truncated back-propagation, demo replay (reset to the reference when the mean body
-error exceeds 0.2 m) and global-norm clipping of each window's gradient. Loss = tracking
-terms + lambda KL, every term logged by name. The run directory holds resumable state
+random start frames, small initial-state noise; optionally after a no-gradient lead-in of
+the policy's own tracking) through the closed loop of `tracker.track`, with truncated
+back-propagation, demo replay (reset to the reference when the mean body error exceeds
+0.2 m) and global-norm clipping of each window's gradient. Loss = tracking terms + lambda
+KL, every term logged by name. The run directory holds resumable state
 (Flax msgpack) and a JSON-lines log; `--export` writes the committed checkpoint (see
 `core.skills.checkpoint`).
 """
@@ -43,13 +44,17 @@ from core.skills.warm_start import warm_start
 class TrainConfig:
     """Optimisation settings (paper values where it gives them)."""
 
-    iterations: int = 2000  # optimiser steps (4.4 s each alone on 2 cores: ~2.5 h)
+    iterations: int = 2000  # optimiser steps (4-9 s each alone on 2 cores: docs/tracker.md)
     batch: int = 4  # rollout windows per step (paper: 300 on an A100; 2 CPU cores here)
     window: int = 24  # control steps per rollout window (0.8 s at 30 Hz)
     truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
     learning_rate: float = 3e-4  # Adam (paper: 3e-4)
     grad_clip: float = 0.4  # global-norm clipping per window (public code: 0.4, per batch)
     replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
+    # Up to this many control steps (uniform per window) of the policy's own tracking, with
+    # no gradient, before each window: windows then start from the drifted states the
+    # policy reaches on its own, not only from the reference (0 = off).
+    lead_in: int = 0
     init_angle_noise: float = 0.02  # [rad] std of the initial joint-angle noise
     init_rate_noise: float = 0.1  # [rad/s] std of the initial joint-rate noise
     loop_seconds: float = 10.0  # looping clips are extended to this for sampling
@@ -106,17 +111,63 @@ def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
     return jnp.mean(jnp.linalg.norm(sim.pos - ref.pos, axis=-1))
 
 
+def demo_replay(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
+                error: jax.Array, q: jax.Array, qd: jax.Array) -> Any:
+    """Demo replay: past `replay_threshold_m` of mean body error, the state restarts from the
+    reference frame (q (35,), qd (34,)); no gradient flows through the reset."""
+    reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
+    ref_state = jax.lax.stop_gradient(init(sim_config, sys, q, qd))
+    return jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state)
+
+
+def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: SkillCVAE,
+                 bank: ReferenceBank, norm: Normalizer):
+    """lead_in(params, key, start, state) -> (state, steps): the policy's own tracking from
+    `state` at reference frame `start` for a random 0..`config.lead_in` steps (demo replay
+    on, no gradient). The window that follows starts at frame start + steps from there."""
+
+    def lead_in(params: Any, key: jax.Array, start: jax.Array, state: Any
+                ) -> tuple[Any, jax.Array]:
+        params, state = jax.lax.stop_gradient((params, state))
+        length_key, key = jax.random.split(key)
+        steps = jax.random.randint(length_key, (), 0, config.lead_in + 1)
+        q, qd, ref = bank.window(start, config.lead_in + 1)
+
+        def step(state, inputs):
+            t, z_key = inputs
+            target = jax.tree.map(lambda x: x[t + 1], ref)
+            moved, _ = track(sim_config, sys, model, params, norm, state,
+                             TrackTarget(target, q[t + 1, 7:]), z_key)
+            moved = demo_replay(config, sim_config, sys, moved,
+                                mean_body_error(sim_link_state(moved), target), q[t + 1],
+                                qd[t + 1])
+            return jax.tree.map(lambda m, s: jnp.where(t < steps, m, s), moved, state), None
+
+        state, _ = jax.lax.scan(step, state, (jnp.arange(config.lead_in),
+                                              jax.random.split(key, config.lead_in)))
+        return state, steps
+
+    return lead_in
+
+
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
                       model: SkillCVAE, bank: ReferenceBank, norm: Normalizer):
-    """loss(params, key, start) -> (scalar, Metrics) for one window starting at `start`."""
+    """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
+    (after the lead-in, when `config.lead_in` > 0)."""
+    lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
-        q, qd, ref = bank.window(start, config.window + 1)
-        noise_key, key = jax.random.split(key)
+        noise_key, lead_key, key = jax.random.split(key, 3)
         angle_key, rate_key = jax.random.split(noise_key)
-        q0 = q[0].at[7:].add(config.init_angle_noise * jax.random.normal(angle_key, (28,)))
-        qd0 = qd[0].at[6:].add(config.init_rate_noise * jax.random.normal(rate_key, (28,)))
+        q0 = bank.q[start].at[7:].add(
+            config.init_angle_noise * jax.random.normal(angle_key, (28,)))
+        qd0 = bank.qd[start].at[6:].add(
+            config.init_rate_noise * jax.random.normal(rate_key, (28,)))
         state = init(sim_config, sys, q0, qd0)
+        if config.lead_in > 0:
+            state, steps = lead_in(params, lead_key, start, state)
+            start = start + steps
+        q, qd, ref = bank.window(start, config.window + 1)
 
         def step(carry, t):
             state, key = carry
@@ -131,10 +182,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
                     + config.vel_weight * terms[2] + config.ang_weight * terms[3]
                     + config.balance_weight * balance)
-            # Demo replay: far off the reference, restart from it (no gradient through it).
             reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
-            ref_state = jax.lax.stop_gradient(init(sim_config, sys, q[t + 1], qd[t + 1]))
-            state = jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state)
+            state = demo_replay(config, sim_config, sys, state, error, q[t + 1], qd[t + 1])
             # Truncated back-propagation through time.
             cut = (t + 1) % config.truncate_every == 0
             state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
@@ -201,7 +250,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     library = load_library()
     bank = build_bank(library, config.loop_seconds)
     norm = normalizer_from_bank(bank)
-    starts = jnp.asarray(window_starts(bank, config.window + 1))
+    starts = jnp.asarray(window_starts(bank, config.lead_in + config.window + 1))
     sys = load_system(sim_config)
     model = SkillCVAE(skill)
     optimizer = make_optimizer(config)
@@ -223,8 +272,11 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     def update(params, opt_state, key):
         pick_key, roll_key = jax.random.split(key)
         start = jax.random.choice(pick_key, starts, (config.batch,))
-        grads, metrics, norms = jax.vmap(clipped_window_grad, in_axes=(None, 0, 0))(
-            params, jax.random.split(roll_key, config.batch), start)
+        # Windows one after another (lax.map), not vmapped: batched, every window pays for
+        # the others' contact-solver work and selects (measured 2x slower on 2 cores).
+        grads, metrics, norms = jax.lax.map(
+            lambda args: clipped_window_grad(params, *args),
+            (jax.random.split(roll_key, config.batch), start))
         grads = jax.tree.map(lambda g: g.mean(axis=0), grads)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         metrics = jax.tree.map(jnp.mean, metrics)
@@ -297,8 +349,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--replay-threshold", type=float,
                         default=TrainConfig.replay_threshold_m,
                         help="demo replay resets a window past this mean body error [m]")
+    parser.add_argument("--lead-in", type=int, default=TrainConfig.lead_in,
+                        help="up to this many steps of the policy's own tracking (no "
+                             "gradient) before each window")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
+    parser.add_argument("--action-scale", type=float, default=SkillConfig.action_scale,
+                        help="[rad] largest PD target offset from the current joint angles")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this exported checkpoint (e.g. to continue "
                              "the committed one)")
@@ -308,14 +365,14 @@ def main(argv: list[str] | None = None) -> None:
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
-                     replay_threshold_m=args.replay_threshold)
-    skill = replace(SkillConfig(), hidden=tuple(args.hidden))
+                     replay_threshold_m=args.replay_threshold, lead_in=args.lead_in)
+    skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale)
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
-        # Runs saved before the balance term existed trained without it.
-        saved_train = {"balance_weight": 0.0, **data["train"]}
+        # Runs saved before the balance term and the lead-in existed trained without them.
+        saved_train = {"balance_weight": 0.0, "lead_in": 0, **data["train"]}
         config = replace(TrainConfig(**saved_train), iterations=args.iterations)
         skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
         sim_config = SimConfig(**data["sim"])
