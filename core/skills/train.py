@@ -112,12 +112,13 @@ def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
 
 
 def demo_replay(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
-                error: jax.Array, q: jax.Array, qd: jax.Array) -> Any:
+                error: jax.Array, q: jax.Array, qd: jax.Array) -> tuple[Any, jax.Array]:
     """Demo replay: past `replay_threshold_m` of mean body error, the state restarts from the
-    reference frame (q (35,), qd (34,)); no gradient flows through the reset."""
+    reference frame (q (35,), qd (34,)); no gradient flows through the reset. Returns the
+    state and whether it was reset."""
     reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
     ref_state = jax.lax.stop_gradient(init(sim_config, sys, q, qd))
-    return jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state)
+    return jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state), reset
 
 
 def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: SkillCVAE,
@@ -138,9 +139,9 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
             target = jax.tree.map(lambda x: x[t + 1], ref)
             moved, _ = track(sim_config, sys, model, params, norm, state,
                              TrackTarget(target, q[t + 1, 7:]), z_key)
-            moved = demo_replay(config, sim_config, sys, moved,
-                                mean_body_error(sim_link_state(moved), target), q[t + 1],
-                                qd[t + 1])
+            moved, _ = demo_replay(config, sim_config, sys, moved,
+                                   mean_body_error(sim_link_state(moved), target), q[t + 1],
+                                   qd[t + 1])
             return jax.tree.map(lambda m, s: jnp.where(t < steps, m, s), moved, state), None
 
         state, _ = jax.lax.scan(step, state, (jnp.arange(config.lead_in),
@@ -182,8 +183,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
                     + config.vel_weight * terms[2] + config.ang_weight * terms[3]
                     + config.balance_weight * balance)
-            reset = jax.lax.stop_gradient(error) > config.replay_threshold_m
-            state = demo_replay(config, sim_config, sys, state, error, q[t + 1], qd[t + 1])
+            state, reset = demo_replay(config, sim_config, sys, state, error, q[t + 1],
+                                       qd[t + 1])
             # Truncated back-propagation through time.
             cut = (t + 1) % config.truncate_every == 0
             state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
