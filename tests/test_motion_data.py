@@ -7,12 +7,14 @@ import json
 import numpy as np
 import pytest
 
+from core.character.kinematics import collider_z_extent
 from core.character.mjcf import STANDING_ROOT_HEIGHT
 from core.character.skeleton import SKELETON
 from core.data.deepmimic import CLIP_FILES, parse_clip
-from core.data.library import MotionLibrary, build_library, load_library
+from core.data.library import MotionLibrary, build_library, library_path, load_library
 from core.data.motion import Motion
 from core.data.quality import clip_report, seam_speed_ratio
+from core.data.retarget import SEAM_BLEND_SECONDS, pose_to_q, sample_root_and_joints, seam_blend
 from core.rotations import heading_angle, quat_rotate, yaw_quat
 
 LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn_left1",
@@ -117,6 +119,36 @@ def test_loops_extend_without_jumps_and_keep_their_first_cycle(library: MotionLi
     assert np.all(np.abs(many.q[:, 2] - STANDING_ROOT_HEIGHT) < 0.1)
 
 
+def test_seam_blend_splits_the_mismatch_and_leaves_mid_cycle_alone():
+    phase = np.linspace(0.0, 1.0, 201)
+    share = seam_blend(phase, duration=2.0)
+    assert share[0] == -0.5 and share[-1] == 0.5  # end + m/2 meets start - m/2
+    width = SEAM_BLEND_SECONDS / 2.0
+    middle = (phase >= width) & (phase <= 1.0 - width)
+    assert np.all(share[middle] == 0.0)
+    assert np.all(np.diff(share) >= 0.0) and np.all(np.abs(share) <= 0.5)
+    # A cycle shorter than two blend spans is blended over its halves.
+    assert seam_blend(np.array([0.5]), duration=0.3)[0] == 0.0
+
+
+def test_loops_keep_the_capture_mid_cycle_and_both_run_soles_reach_the_floor(
+        library: MotionLibrary):
+    kf = library.keyframes["run"]
+    run = library.motion("run")
+    times = np.arange(run.num_frames) / run.fps
+    pose, phase = sample_root_and_joints(kf, times)
+    capture = pose_to_q(*pose)
+    width = SEAM_BLEND_SECONDS / kf.duration
+    middle = (phase > width) & (phase < 1.0 - width)
+    assert middle.sum() >= 5
+    np.testing.assert_allclose(run.q[middle, 7:], capture[middle, 7:], atol=1e-9)
+    # A whole-cycle ramp used to bend the right knee further than the capture ever does,
+    # so that the right sole stayed 4.4 cm above the floor through the whole run.
+    low, _ = collider_z_extent(run.link_pos, run.link_rot)
+    for foot in ("left_foot", "right_foot"):
+        assert low[:, SKELETON.index(foot)].min() < 0.02, foot
+
+
 def test_one_shot_clips_hold_their_last_frame(library: MotionLibrary):
     kick = library.motion("kick")
     longer = library.motion("kick", kick.duration + 1.0)
@@ -128,7 +160,7 @@ def test_build_is_deterministic_and_cache_round_trips(tmp_path, library: MotionL
     again = build_library()
     assert again.content_hash() == library.content_hash()
     cached = load_library(tmp_path)  # missing: builds and saves
-    assert (tmp_path / "motion_library_v1.npz").exists()
+    assert library_path(tmp_path).exists()
     reloaded = load_library(tmp_path)
     assert reloaded.content_hash() == cached.content_hash() == library.content_hash()
     np.testing.assert_array_equal(reloaded.motion("run").q, library.motion("run").q)

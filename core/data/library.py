@@ -23,7 +23,7 @@ from core.data.motion import Motion
 from core.data.npz_cache import read_npz, write_npz
 from core.data.retarget import FPS, keyframes_to_q
 
-LIBRARY_VERSION = 1
+LIBRARY_VERSION = 2  # 2: loop seams blended over 0.25 s instead of a whole-cycle ramp
 MIRROR_SUFFIX = "_mirror"
 _KEYFRAME_ARRAYS = ("times", "root_pos", "root_quat", "joint_quats", "hinge_angles")
 

@@ -25,6 +25,10 @@ from core.rotations import (
 )
 
 FPS = 30.0
+# [s] on each side of a loop seam, the span over which the mismatch is blended away: the
+# whole-cycle ramp used before bent the run's right knee by up to 0.28 rad more than the
+# capture (its right sole then never reached the floor, 4.4 cm above it throughout).
+SEAM_BLEND_SECONDS = 0.25
 
 
 def _interpolate(kf: Keyframes, local_t: np.ndarray):
@@ -109,12 +113,26 @@ def seam_mismatch(kf: Keyframes) -> np.ndarray:
     return np.angle(np.exp(1j * (q[0, 7:] - q[1, 7:])))
 
 
+def seam_blend(phase: np.ndarray, duration: float,
+               blend_seconds: float = SEAM_BLEND_SECONDS) -> np.ndarray:
+    """(T,) share of the seam mismatch added to a looping clip's hinge angles at `phase`
+    (T,) in [0, 1]: -1/2 at a cycle's start, easing (smoothstep) to 0 within `blend_seconds`,
+    0 through the middle of the cycle, easing to +1/2 at its end. The last frame plus half the
+    mismatch meets the first frame minus half of it, so angles are continuous across seams,
+    and no frame is moved by more than half the mismatch."""
+    width = min(blend_seconds / duration, 0.5)
+    ease = lambda x: x * x * (3.0 - 2.0 * x)  # noqa: E731
+    after_start = ease(np.clip(phase / width, 0.0, 1.0))
+    before_end = ease(np.clip((phase - (1.0 - width)) / width, 0.0, 1.0))
+    return 0.5 * (before_end - (1.0 - after_start))
+
+
 def keyframes_to_q(kf: Keyframes, seconds: float | None = None, fps: float = FPS) -> np.ndarray:
     """q (T, 35) sampled at exactly `fps` from t = 0 for `seconds` (default: the clip).
 
-    The clips' loops do not close exactly (joint angles differ by up to 0.57 rad between a
-    cycle's last and first frame), so a looping clip's hinge angles get a linear ramp over
-    each cycle that cancels the mismatch: angles are continuous across seams.
+    The clips' loops do not close exactly (joint angles differ by up to 0.92 rad between a
+    cycle's last and first frame), so a looping clip's hinge angles are blended across each
+    seam (`seam_blend`): continuous there, and the source pose elsewhere in the cycle.
     """
     seconds = kf.duration if seconds is None else seconds
     # A clip's duration is a float sum of frame times; allow 1/3 ms of rounding at the end.
@@ -122,7 +140,7 @@ def keyframes_to_q(kf: Keyframes, seconds: float | None = None, fps: float = FPS
     pose, phase = sample_root_and_joints(kf, times)
     q = pose_to_q(*pose)
     if kf.loop:
-        q[:, 7:] += phase[:, None] * seam_mismatch(kf)
+        q[:, 7:] += seam_blend(phase, kf.duration)[:, None] * seam_mismatch(kf)
     return q
 
 

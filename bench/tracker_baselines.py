@@ -1,0 +1,217 @@
+"""Yardsticks for the tracker: how long controllers without a learnt policy keep a clip up.
+
+    .venv/bin/python -m bench.tracker_baselines [--clip walk] [--seconds 10] [--samples 128]
+        [--elites 16] [--no-sampling] [--json]
+
+From the clip's first frame, with the simulation the tracker uses:
+- feedforward: PD targets q*_{t+1} + kd/kp qd*_{t+1}, what the warm start imitates.
+- balance: the same plus hand-written balance feedback through the hips (`balance_feedback`).
+- sampling: a SAMCON-style search (Liu et al. 2010) on top of `balance`: every 3 control
+  steps, `samples` constant PD-target offsets (0.1 rad noise plus half the parent's offset)
+  are simulated from the `elites` best states so far, and the `elites` with the lowest
+  tracking cost are kept. Open loop and found for one clip: not a controller, a measure of
+  how far a search over PD targets gets with this character and these gains.
+Prints one line per controller; with --json, a last line {controller: summary}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from core.character.skeleton import SKELETON
+from core.data.library import load_library
+from core.rotations import heading_angle, quat_conj, quat_rotate, yaw_quat
+from core.sim.simulator import SimConfig, control_step, init, load_system
+from core.skills.evaluate import reference, tracking_summary
+from core.skills.observation import LinkState
+from core.skills.tracker import sim_link_state
+from core.skills.warm_start import pd_feedforward_targets
+
+FEET = ("left", "right")
+HIP = {side: SKELETON.q_slices[SKELETON.index(f"{side}_thigh")].start - 7 for side in FEET}
+FOOT = {side: SKELETON.index(f"{side}_foot") for side in FEET}
+UP = jnp.array([0.0, 0.0, 1.0])
+SEGMENT = 3  # control steps per sampled offset (0.1 s, as in SAMCON)
+OFFSET_NOISE = 0.1  # [rad] per hinge, per sample
+
+
+class BalanceGains(NamedTuple):
+    """Balance feedback gains (the best of a small grid on the walk, docs/tracker.md)."""
+
+    torso: float = 5.0  # stance hip pitch / roll per unit of pelvis up-axis error [rad]
+    velocity: float = 0.5  # swing hip per pelvis velocity error [rad / (m/s)]
+    yaw: float = 2.0  # stance hip yaw per pelvis heading error [rad / rad]
+
+
+def wrap(angle: jax.Array) -> jax.Array:
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def balance_feedback(sim: LinkState, ref: LinkState, stance_height: float,
+                     gains: BalanceGains) -> jax.Array:
+    """(28,) [rad] PD-target corrections on the hips from one frame's simulated and reference
+    link states. A hip's hinges are Y, Z, X in the pelvis frame (character faces +x).
+
+    - Stance legs (reference foot below `stance_height` [m]) turn the pelvis back towards
+      the reference: with the foot planted, raising a hip angle by e turns the pelvis by -e.
+    - Swing legs place the foot towards where the pelvis is going too fast (SIMBICON's foot
+      placement): forward is -Y, left is +X.
+    """
+    inverse_heading = quat_conj(yaw_quat(heading_angle(sim.rot[0])))
+    up_error = (quat_rotate(inverse_heading, quat_rotate(sim.rot[0], UP))
+                - quat_rotate(inverse_heading, quat_rotate(ref.rot[0], UP)))
+    pitch_error, roll_error = up_error[0], -up_error[1]  # leaning forward / rolled about +x
+    yaw_error = wrap(heading_angle(sim.rot[0]) - heading_angle(ref.rot[0]))
+    velocity_error = quat_rotate(inverse_heading, sim.vel[0] - ref.vel[0])
+    out = jnp.zeros(SKELETON.act_size)
+    for side in FEET:
+        stance = jax.nn.sigmoid((stance_height - ref.pos[FOOT[side], 2]) / 0.005)
+        swing = 1.0 - stance
+        y, z, x = HIP[side], HIP[side] + 1, HIP[side] + 2
+        out = out.at[y].add(stance * gains.torso * pitch_error
+                            - swing * gains.velocity * velocity_error[0])
+        out = out.at[x].add(stance * gains.torso * roll_error
+                            + swing * gains.velocity * velocity_error[1])
+        out = out.at[z].add(stance * gains.yaw * yaw_error)
+    return out
+
+
+def tracking_cost(sim: LinkState, ref: LinkState) -> jax.Array:
+    """() the sampling search's cost of one state: body-position error plus pose (root
+    relative), velocity, heading and pelvis tilt errors [m, m/s, rad]."""
+    position = jnp.linalg.norm(sim.pos - ref.pos, axis=-1).mean()
+    pose = jnp.linalg.norm((sim.pos - sim.pos[0]) - (ref.pos - ref.pos[0]), axis=-1).mean()
+    velocity = jnp.linalg.norm(sim.vel - ref.vel, axis=-1).mean()
+    heading = jnp.abs(wrap(heading_angle(sim.rot[0]) - heading_angle(ref.rot[0])))
+    tilt = jnp.linalg.norm(quat_rotate(sim.rot[0], UP) - quat_rotate(ref.rot[0], UP))
+    return position + 2.0 * pose + 0.05 * velocity + 0.3 * heading + 0.5 * tilt
+
+
+class Clip(NamedTuple):
+    q: jax.Array  # (T + 1, 35)
+    qd: jax.Array  # (T + 1, 34)
+    links: LinkState  # (T + 1, 13, ...)
+    feedforward: jax.Array  # (T, 28) [rad] PD targets of step t -> t + 1
+    stance_height: float  # [m] foot origin height below which a reference foot is planted
+
+
+def load_clip(name: str, seconds: float) -> Clip:
+    (q, qd, ref), own = reference(load_library(), name, round(seconds * 30) + 1)
+    q, qd, links = q[:own], qd[:own], jax.tree.map(lambda x: x[:own], ref.links)
+    foot_heights = np.asarray(links.pos[:, [FOOT[s] for s in FEET], 2])
+    return Clip(q, qd, links, pd_feedforward_targets(q[1:], qd[1:]),
+                float(foot_heights.min()) + 0.02)
+
+
+def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
+                ) -> np.ndarray:
+    """Link positions (T, 13, 3) of the feed-forward (+ feedback) controller."""
+
+    @jax.jit
+    def rollout(gains):
+        def step(state, t):
+            ref = jax.tree.map(lambda x: x[t], clip.links)
+            targets = clip.feedforward[t] + balance_feedback(
+                sim_link_state(state), ref, clip.stance_height, gains)
+            state = control_step(sim_config, sys, state, targets)
+            return state, sim_link_state(state).pos
+
+        state = init(sim_config, sys, clip.q[0], clip.qd[0])
+        return jax.lax.scan(step, state, jnp.arange(clip.feedforward.shape[0]))[1]
+
+    return np.asarray(rollout(gains))
+
+
+def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
+                    samples: int, elites: int, key: jax.Array) -> np.ndarray:
+    """Link positions (T', 13, 3) along the best elite's lineage, T' = whole segments."""
+
+    @jax.jit
+    def segment(states, offsets, t0):
+        parents = jax.tree.map(lambda x: x[jnp.arange(samples) % elites], states)
+
+        def simulate(args):
+            state, offset = args
+
+            def step(state, t):
+                ref = jax.tree.map(lambda x: x[t], clip.links)
+                targets = clip.feedforward[t] + offset + balance_feedback(
+                    sim_link_state(state), ref, clip.stance_height, gains)
+                state = control_step(sim_config, sys, state, targets)
+                return state, sim_link_state(state).pos
+
+            return jax.lax.scan(step, state, t0 + jnp.arange(SEGMENT))
+
+        # One sample after another: vmapped Brax rollouts are slower on two cores.
+        states, pos = jax.lax.map(simulate, (parents, offsets))
+        ref = jax.tree.map(lambda x: x[t0 + SEGMENT], clip.links)
+        costs = jax.vmap(lambda s: tracking_cost(sim_link_state(s), ref))(states)
+        return states, pos, jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+
+    start = init(sim_config, sys, clip.q[0], clip.qd[0])
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (elites, *x.shape)), start)
+    offsets = jnp.zeros((elites, SKELETON.act_size))
+    lineage: list[np.ndarray] = [np.zeros((elites, 0, SKELETON.num_links, 3))]
+    for k in tqdm(range(clip.feedforward.shape[0] // SEGMENT), desc="segments"):
+        key, noise_key = jax.random.split(key)
+        parent = jnp.arange(samples) % elites
+        proposals = 0.5 * offsets[parent] + OFFSET_NOISE * jax.random.normal(
+            noise_key, (samples, SKELETON.act_size))
+        new, pos, costs = segment(states, proposals, k * SEGMENT)
+        best = np.argsort(np.asarray(costs))[:elites]
+        states = jax.tree.map(functools.partial(jnp.take, indices=best, axis=0), new)
+        offsets = proposals[best]
+        parents = np.asarray(parent)[best]
+        lineage = [np.concatenate([lineage[0][parents], np.asarray(pos)[best]], axis=1)]
+    return lineage[0][0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clip", default="walk")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--samples", type=int, default=128)
+    parser.add_argument("--elites", type=int, default=16)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-sampling", action="store_true")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    sim_config = SimConfig()
+    sys = load_system(sim_config)
+    clip = load_clip(args.clip, args.seconds)
+    ref_pos = np.asarray(clip.links.pos[1:])
+    no_feedback = BalanceGains(0.0, 0.0, 0.0)
+    runs = {"feedforward": lambda: closed_loop(sim_config, sys, clip, no_feedback),
+            "balance": lambda: closed_loop(sim_config, sys, clip, BalanceGains())}
+    if not args.no_sampling:
+        runs["sampling"] = lambda: sampling_search(sim_config, sys, clip, BalanceGains(),
+                                                   args.samples, args.elites,
+                                                   jax.random.PRNGKey(args.seed))
+    results = {}
+    for name, run in runs.items():
+        start = time.perf_counter()
+        pos = run()
+        summary = tracking_summary(pos, ref_pos[: len(pos)])
+        summary["error_at_1s_m"] = float(np.linalg.norm(pos[29] - ref_pos[29], axis=-1).mean())
+        summary["wall_s"] = time.perf_counter() - start
+        results[name] = summary
+        fall = f"fell at {summary['first_fall_s']:.2f} s" if summary["fell"] else "no fall"
+        print(f"{args.clip} {name:12s} mean {summary['mean_error_m']:.3f} m  at 1 s "
+              f"{summary['error_at_1s_m']:.3f} m  {fall}  ({summary['wall_s']:.0f} s)",
+              flush=True)
+    if args.json:
+        print(json.dumps({"clip": args.clip, "samples": args.samples, "elites": args.elites,
+                          **results}))
+
+
+if __name__ == "__main__":
+    main()
