@@ -5,7 +5,7 @@
 
 From the clip's first frame, with the simulation the tracker uses:
 - feedforward: PD targets q*_{t+1} + kd/kp qd*_{t+1}, what the warm start imitates.
-- balance: the same plus hand-written balance feedback through the hips (`balance_feedback`).
+- balance: the same plus the hand-written balance feedback of core/skills/balance.py.
 - sampling: a SAMCON-style search (Liu et al. 2010) on top of `balance`: every 3 control
   steps, `samples` constant PD-target offsets (0.1 rad noise plus half the parent's offset)
   are simulated from the `elites` best states so far, and the `elites` with the lowest
@@ -29,60 +29,16 @@ from tqdm import tqdm
 
 from core.character.skeleton import SKELETON
 from core.data.library import load_library
-from core.rotations import heading_angle, quat_conj, quat_rotate, yaw_quat
+from core.rotations import heading_angle, quat_rotate
 from core.sim.simulator import SimConfig, control_step, init, load_system
+from core.skills.balance import UP, BalanceGains, balance_feedback, wrap
 from core.skills.evaluate import reference, tracking_summary
 from core.skills.observation import LinkState
 from core.skills.tracker import sim_link_state
 from core.skills.warm_start import pd_feedforward_targets
 
-FEET = ("left", "right")
-HIP = {side: SKELETON.q_slices[SKELETON.index(f"{side}_thigh")].start - 7 for side in FEET}
-FOOT = {side: SKELETON.index(f"{side}_foot") for side in FEET}
-UP = jnp.array([0.0, 0.0, 1.0])
 SEGMENT = 3  # control steps per sampled offset (0.1 s, as in SAMCON)
 OFFSET_NOISE = 0.1  # [rad] per hinge, per sample
-
-
-class BalanceGains(NamedTuple):
-    """Balance feedback gains (the best of a small grid on the walk, docs/tracker.md)."""
-
-    torso: float = 5.0  # stance hip pitch / roll per unit of pelvis up-axis error [rad]
-    velocity: float = 0.5  # swing hip per pelvis velocity error [rad / (m/s)]
-    yaw: float = 2.0  # stance hip yaw per pelvis heading error [rad / rad]
-
-
-def wrap(angle: jax.Array) -> jax.Array:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
-
-
-def balance_feedback(sim: LinkState, ref: LinkState, stance_height: float,
-                     gains: BalanceGains) -> jax.Array:
-    """(28,) [rad] PD-target corrections on the hips from one frame's simulated and reference
-    link states. A hip's hinges are Y, Z, X in the pelvis frame (character faces +x).
-
-    - Stance legs (reference foot below `stance_height` [m]) turn the pelvis back towards
-      the reference: with the foot planted, raising a hip angle by e turns the pelvis by -e.
-    - Swing legs place the foot towards where the pelvis is going too fast (SIMBICON's foot
-      placement): forward is -Y, left is +X.
-    """
-    inverse_heading = quat_conj(yaw_quat(heading_angle(sim.rot[0])))
-    up_error = (quat_rotate(inverse_heading, quat_rotate(sim.rot[0], UP))
-                - quat_rotate(inverse_heading, quat_rotate(ref.rot[0], UP)))
-    pitch_error, roll_error = up_error[0], -up_error[1]  # leaning forward / rolled about +x
-    yaw_error = wrap(heading_angle(sim.rot[0]) - heading_angle(ref.rot[0]))
-    velocity_error = quat_rotate(inverse_heading, sim.vel[0] - ref.vel[0])
-    out = jnp.zeros(SKELETON.act_size)
-    for side in FEET:
-        stance = jax.nn.sigmoid((stance_height - ref.pos[FOOT[side], 2]) / 0.005)
-        swing = 1.0 - stance
-        y, z, x = HIP[side], HIP[side] + 1, HIP[side] + 2
-        out = out.at[y].add(stance * gains.torso * pitch_error
-                            - swing * gains.velocity * velocity_error[0])
-        out = out.at[x].add(stance * gains.torso * roll_error
-                            + swing * gains.velocity * velocity_error[1])
-        out = out.at[z].add(stance * gains.yaw * yaw_error)
-    return out
 
 
 def tracking_cost(sim: LinkState, ref: LinkState) -> jax.Array:
@@ -101,15 +57,12 @@ class Clip(NamedTuple):
     qd: jax.Array  # (T + 1, 34)
     links: LinkState  # (T + 1, 13, ...)
     feedforward: jax.Array  # (T, 28) [rad] PD targets of step t -> t + 1
-    stance_height: float  # [m] foot origin height below which a reference foot is planted
 
 
 def load_clip(name: str, seconds: float) -> Clip:
     (q, qd, ref), own = reference(load_library(), name, round(seconds * 30) + 1)
     q, qd, links = q[:own], qd[:own], jax.tree.map(lambda x: x[:own], ref.links)
-    foot_heights = np.asarray(links.pos[:, [FOOT[s] for s in FEET], 2])
-    return Clip(q, qd, links, pd_feedforward_targets(q[1:], qd[1:]),
-                float(foot_heights.min()) + 0.02)
+    return Clip(q, qd, links, pd_feedforward_targets(q[1:], qd[1:]))
 
 
 def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
@@ -120,8 +73,7 @@ def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
     def rollout(gains):
         def step(state, t):
             ref = jax.tree.map(lambda x: x[t], clip.links)
-            targets = clip.feedforward[t] + balance_feedback(
-                sim_link_state(state), ref, clip.stance_height, gains)
+            targets = clip.feedforward[t] + balance_feedback(sim_link_state(state), ref, gains)
             state = control_step(sim_config, sys, state, targets)
             return state, sim_link_state(state).pos
 
@@ -145,7 +97,7 @@ def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceG
             def step(state, t):
                 ref = jax.tree.map(lambda x: x[t], clip.links)
                 targets = clip.feedforward[t] + offset + balance_feedback(
-                    sim_link_state(state), ref, clip.stance_height, gains)
+                    sim_link_state(state), ref, gains)
                 state = control_step(sim_config, sys, state, targets)
                 return state, sim_link_state(state).pos
 

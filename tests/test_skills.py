@@ -179,7 +179,7 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2)
-    skill = replace(TINY_SKILL, action_scale=1.5)
+    skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
     train(config, skill, FAST_SIM, tmp_path, progress=False)
     resumed = train(replace(config, iterations=3), skill, FAST_SIM, tmp_path, progress=False)
     assert resumed.iteration == 3
@@ -192,6 +192,8 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     export_checkpoint(tmp_path, tmp_path / "export", curve_png=tmp_path / "curve.png")
     card = (tmp_path / "export" / "card.md").read_text()
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
-    assert "--balance-weight 1 " in card and "--lead-in 2 --action-scale 1.5" in card
+    assert "--balance-weight 1 " in card
+    assert "--lead-in 2 --action-scale 1.5 --balance-feedback --export" in card
+    assert "plus the hip balance feedback" in card
     assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

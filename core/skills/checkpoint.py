@@ -84,7 +84,7 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in"}
-SKILL_FLAGS = {"action_scale": "--action-scale"}
+SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback"}
 
 
 def command_flags(progress: dict) -> str:
@@ -94,7 +94,10 @@ def command_flags(progress: dict) -> str:
     # module (library, warm start, optimiser) is only needed when exporting.
     from core.skills.train import TrainConfig
 
-    flags = [f" {flag} {progress[group][name]:g}"
+    def flag_text(flag: str, value: float | bool) -> str:
+        return f" {flag}" if isinstance(value, bool) else f" {flag} {value:g}"
+
+    flags = [flag_text(flag, progress[group][name])
              for group, table, defaults in (("train", TRAIN_FLAGS, TrainConfig()),
                                             ("skill", SKILL_FLAGS, SkillConfig()))
              for name, flag in table.items()
@@ -151,7 +154,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"per {progress['sim']['control_hz']:g} Hz control step",
         f"- Network: hidden {progress['skill']['hidden']}, latent {progress['skill']['latent']},"
         f" KL weight {progress['skill']['kl_weight']}, PD target offsets up to"
-        f" {progress['skill']['action_scale']:g} rad",
+        f" {progress['skill']['action_scale']:g} rad"
+        + (", plus the hip balance feedback of core/skills/balance.py"
+           if progress["skill"].get("balance_feedback") else ""),
         "- Training metrics, mean of the last 50 iterations: "
         + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),
         "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`).",

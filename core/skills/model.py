@@ -33,6 +33,9 @@ class SkillConfig:
     # all after 330 iterations of an earlier run, leaving the decoder blind to the target).
     kl_weight: float = 0.01
     action_scale: float = 0.5  # [rad] decoder output (tanh) times this = PD target offset
+    # Add core/skills/balance.py's hand-written hip feedback to the PD targets (not in the
+    # paper): the decoder then learns a residual on a controller that stays up longer.
+    balance_feedback: bool = False
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

@@ -22,6 +22,7 @@ from core.sim.simulator import (
     link_frames,
     link_velocities,
 )
+from core.skills.balance import balance_feedback
 from core.skills.model import SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import LinkState, observe
 
@@ -84,11 +85,14 @@ def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: 
     """PD targets for tracking `target` from `state`; z is sampled when `key` is given,
     the posterior mean otherwise."""
     q, qd = humanoid_q(state), humanoid_qd(state)
-    sim_in, target_in = normalized_inputs(norm, sim_link_state(state), target, q, qd)
+    sim = sim_link_state(state)
+    sim_in, target_in = normalized_inputs(norm, sim, target, q, qd)
     mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
     z = mean if key is None else reparameterize(key, mean, log_var)
-    offsets = model.apply(params, sim_in, z, method=SkillCVAE.decode)
-    return StepInfo(q[7:] + offsets, z, kl_to_standard_normal(mean, log_var))
+    targets = q[7:] + model.apply(params, sim_in, z, method=SkillCVAE.decode)
+    if model.config.balance_feedback:
+        targets = targets + balance_feedback(sim, target.links)
+    return StepInfo(targets, z, kl_to_standard_normal(mean, log_var))
 
 
 def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,

@@ -357,6 +357,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
     parser.add_argument("--action-scale", type=float, default=SkillConfig.action_scale,
                         help="[rad] largest PD target offset from the current joint angles")
+    parser.add_argument("--balance-feedback", action="store_true",
+                        help="add core/skills/balance.py's hip feedback to the PD targets")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this exported checkpoint (e.g. to continue "
                              "the committed one)")
@@ -367,7 +369,8 @@ def main(argv: list[str] | None = None) -> None:
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in)
-    skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale)
+    skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
+                    balance_feedback=args.balance_feedback)
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults

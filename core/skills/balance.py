@@ -1,0 +1,81 @@
+"""Hand-written balance feedback through the hips, added to PD targets (docs/tracker.md).
+
+Not in the paper. Plain PD tracking of a walk falls within a second: the pelvis tilts and,
+above all, yaws away from the reference (0.5 rad within 0.7 s) while the feet stay put.
+This feedback turns the pelvis back through the stance hips and places the swing foot
+against the pelvis's velocity error (SIMBICON's foot placement), from the simulated and
+reference link states of one frame. It doubles how long feed-forward PD keeps the walk up
+(`bench.tracker_baselines`) and is an option of the skill CVAE's controller
+(`SkillConfig.balance_feedback`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from core.character.skeleton import SKELETON
+from core.rotations import heading_angle, quat_conj, quat_rotate, yaw_quat
+from core.skills.observation import LinkState
+
+SIDES = ("left", "right")
+# Index of each hip's first hinge among the 28 actions; its hinges are Y, Z, X in the pelvis
+# frame (the character faces +x, its left is +y).
+HIP = {side: SKELETON.q_slices[SKELETON.index(f"{side}_thigh")].start - 7 for side in SIDES}
+FOOT = {side: SKELETON.index(f"{side}_foot") for side in SIDES}
+UP = jnp.array([0.0, 0.0, 1.0])
+# [m] a reference foot whose origin (the ankle) is below this counts as planted: standing
+# flat it is 5.0 cm up, 5.8 cm at the lowest of the walk (heel and toe rolls, the capture's
+# 1 cm float), swinging 8-27 cm.
+STANCE_FOOT_HEIGHT = 0.078
+STANCE_SOFTNESS = 0.005  # [m] width of the sigmoid between stance and swing
+
+
+class BalanceGains(NamedTuple):
+    """Feedback gains: the best of a 42-point grid on the walk (docs/tracker.md)."""
+
+    torso: float = 5.0  # stance hip pitch / roll per unit of pelvis up-axis error [rad]
+    velocity: float = 0.5  # swing hip per pelvis velocity error [rad / (m/s)]
+    yaw: float = 2.0  # stance hip yaw per pelvis heading error [rad / rad]
+
+
+def wrap(angle: jax.Array) -> jax.Array:
+    """Angle [rad] in (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+DEFAULT_GAINS = BalanceGains()
+
+
+def balance_feedback(sim: LinkState, ref: LinkState, gains: BalanceGains = DEFAULT_GAINS,
+                     stance_height: float = STANCE_FOOT_HEIGHT) -> jax.Array:
+    """(28,) [rad] PD-target corrections on the hips for one frame's simulated and
+    reference world-frame link states (13, ...).
+
+    - Stance legs turn the pelvis back towards the reference's tilt and heading: with the
+      foot planted, raising a hip angle by e turns the pelvis by -e about that hinge.
+    - Swing legs move the foot towards where the pelvis is going too fast: forward is -Y,
+      left is +X.
+    """
+    inverse_heading = quat_conj(yaw_quat(heading_angle(sim.rot[0])))
+
+    def up_axis(rot: jax.Array) -> jax.Array:
+        return quat_rotate(inverse_heading, quat_rotate(rot, UP))
+
+    up_error = up_axis(sim.rot[0]) - up_axis(ref.rot[0])
+    pitch_error, roll_error = up_error[0], -up_error[1]  # leaning forward / rolled about +x
+    yaw_error = wrap(heading_angle(sim.rot[0]) - heading_angle(ref.rot[0]))
+    velocity_error = quat_rotate(inverse_heading, sim.vel[0] - ref.vel[0])
+    out = jnp.zeros(SKELETON.act_size)
+    for side in SIDES:
+        stance = jax.nn.sigmoid((stance_height - ref.pos[FOOT[side], 2]) / STANCE_SOFTNESS)
+        swing = 1.0 - stance
+        y, z, x = HIP[side], HIP[side] + 1, HIP[side] + 2
+        out = out.at[y].add(stance * gains.torso * pitch_error
+                            - swing * gains.velocity * velocity_error[0])
+        out = out.at[x].add(stance * gains.torso * roll_error
+                            + swing * gains.velocity * velocity_error[1])
+        out = out.at[z].add(stance * gains.yaw * yaw_error)
+    return out

@@ -1,0 +1,125 @@
+"""The hand-written balance feedback: its signs, its place in the controller, its effect."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from core.data.library import MotionLibrary
+from core.rotations import axis_angle_to_quat, heading_angle, quat_mul, quat_rotate, yaw_quat
+from core.sim.falls import has_fallen
+from core.sim.simulator import SimConfig, control_step, init, load_system
+from core.skills.balance import HIP, SIDES, BalanceGains, balance_feedback
+from core.skills.evaluate import reference
+from core.skills.model import SkillConfig, SkillCVAE
+from core.skills.observation import LinkState
+from core.skills.references import build_bank, normalizer_from_bank
+from core.skills.tracker import policy, sim_link_state
+from core.skills.train import init_params
+from core.skills.warm_start import pd_feedforward_targets
+
+GAINS = BalanceGains()
+ALL_STANCE, ALL_SWING = 10.0, -10.0  # stance heights [m] that make every foot one or the other
+
+
+@pytest.fixture(scope="module")
+def walk_frame(library: MotionLibrary) -> LinkState:
+    motion = library.motion("walk")
+    k = 12
+    return LinkState(*(jnp.asarray(x[k], jnp.float32) for x in (
+        motion.link_pos, motion.link_rot, motion.link_vel, motion.link_ang_vel)))
+
+
+def turned_pelvis(frame: LinkState, local_axis: tuple[float, float, float], angle: float
+                  ) -> LinkState:
+    """The frame with its pelvis turned by `angle` about an axis of its heading frame."""
+    heading = yaw_quat(heading_angle(frame.rot[0]))
+    axis = quat_rotate(heading, jnp.asarray(local_axis, jnp.float32))
+    turn = axis_angle_to_quat(axis, jnp.float32(angle))
+    return frame._replace(rot=frame.rot.at[0].set(quat_mul(turn, frame.rot[0])))
+
+
+def hips(out: jax.Array, hinge: int) -> np.ndarray:
+    """Both hips' correction on hinge 0 (Y), 1 (Z) or 2 (X)."""
+    return np.array([float(out[HIP[side] + hinge]) for side in SIDES])
+
+
+def test_no_error_means_no_correction(walk_frame):
+    for height in (ALL_STANCE, ALL_SWING):
+        np.testing.assert_allclose(balance_feedback(walk_frame, walk_frame, GAINS, height),
+                                   0.0, atol=1e-6)
+
+
+def test_stance_hips_turn_a_leaning_or_turned_pelvis_back(walk_frame):
+    forward = balance_feedback(turned_pelvis(walk_frame, (0, 1, 0), 0.1), walk_frame, GAINS,
+                               ALL_STANCE)
+    # Leaning forward by 0.1 rad: both hips' Y angles rise by torso x sin(0.1) (the pelvis
+    # then turns back), and nothing else moves. (Within 2%: the reference pelvis is not
+    # quite upright, so the up axes differ by slightly less than sin(0.1).)
+    np.testing.assert_allclose(hips(forward, 0), GAINS.torso * np.sin(0.1), rtol=0.02)
+    assert np.abs(np.delete(np.asarray(forward), [HIP[s] for s in SIDES])).max() < 0.01
+    rolled = balance_feedback(turned_pelvis(walk_frame, (1, 0, 0), 0.1), walk_frame, GAINS,
+                              ALL_STANCE)
+    np.testing.assert_allclose(hips(rolled, 2), GAINS.torso * np.sin(0.1), rtol=0.02)
+    turned = balance_feedback(turned_pelvis(walk_frame, (0, 0, 1), 0.2), walk_frame, GAINS,
+                              ALL_STANCE)
+    np.testing.assert_allclose(hips(turned, 1), GAINS.yaw * 0.2, rtol=1e-3)
+    # A swinging leg does not react to the pelvis's orientation.
+    np.testing.assert_allclose(balance_feedback(turned_pelvis(walk_frame, (0, 1, 0), 0.1),
+                                                walk_frame, GAINS, ALL_SWING), 0.0, atol=1e-6)
+
+
+def test_swing_feet_step_towards_where_the_pelvis_is_going_too_fast(walk_frame):
+    heading = yaw_quat(heading_angle(walk_frame.rot[0]))
+    for local, hinge, sign in (((1.0, 0.0, 0.0), 0, -1.0), ((0.0, 1.0, 0.0), 2, 1.0)):
+        push = quat_rotate(heading, jnp.asarray(local, jnp.float32))
+        fast = walk_frame._replace(vel=walk_frame.vel.at[0].add(push))
+        out = balance_feedback(fast, walk_frame, GAINS, ALL_SWING)
+        # forward (-Y swings the thigh forward) and to the left (+X) by velocity gain x 1 m/s
+        np.testing.assert_allclose(hips(out, hinge), sign * GAINS.velocity, rtol=1e-4)
+        assert np.allclose(balance_feedback(fast, walk_frame, GAINS, ALL_STANCE), 0.0,
+                           atol=1e-6)
+
+
+def test_the_controller_adds_the_feedback_only_when_configured(library: MotionLibrary):
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    norm = normalizer_from_bank(bank)
+    skill = SkillConfig(hidden=(16,), latent=4)
+    params = init_params(skill, seed=0)
+    sim_config = SimConfig(substeps=4)
+    sys = load_system(sim_config)
+    (q, qd, ref), _ = reference(library, "walk", 3)
+    state = init(sim_config, sys, q[0].at[3:7].set(jnp.array([0.995, 0.0, 0.0998, 0.0])),
+                 qd[0])  # pelvis pitched forward by 0.2 rad
+    target = jax.tree.map(lambda x: x[1], ref)
+    plain = policy(SkillCVAE(skill), params, norm, state, target, None).pd_targets
+    with_feedback = policy(SkillCVAE(replace(skill, balance_feedback=True)), params, norm,
+                           state, target, None).pd_targets
+    expected = balance_feedback(sim_link_state(state), target.links)
+    assert float(jnp.abs(expected).max()) > 0.1
+    np.testing.assert_allclose(with_feedback - plain, expected, atol=1e-5)
+
+
+def test_feedback_keeps_feed_forward_pd_walking_longer(library: MotionLibrary):
+    """Feed-forward PD alone falls within 1 s of walking (0.97 s); with the feedback the
+    character is still up at 1.5 s (it falls at 2.13 s, bench.tracker_baselines)."""
+    sim_config = SimConfig()
+    sys = load_system(sim_config)
+    (q, qd, ref), _ = reference(library, "walk", 46)
+    feedforward = pd_feedforward_targets(q[1:], qd[1:])
+
+    @jax.jit
+    def fell(scale):
+        def step(state, t):
+            links = jax.tree.map(lambda x: x[t], ref.links)
+            targets = feedforward[t] + scale * balance_feedback(sim_link_state(state), links)
+            state = control_step(sim_config, sys, state, targets)
+            return state, has_fallen(sim_link_state(state).pos, ref.links.pos[t + 1])
+
+        return jax.lax.scan(step, init(sim_config, sys, q[0], qd[0]), jnp.arange(45))[1].any()
+
+    assert bool(fell(0.0)) and not bool(fell(1.0))
