@@ -65,20 +65,27 @@ def load_clip(name: str, seconds: float) -> Clip:
     return Clip(q, qd, links, pd_feedforward_targets(q[1:], qd[1:]))
 
 
+def controlled_step(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
+                    state: Any, t: jax.Array, offset: jax.Array) -> tuple[Any, jax.Array]:
+    """One control step t -> t + 1: feed-forward + feedback + offset (28,) [rad]; returns
+    the new state and its link positions (13, 3)."""
+    ref = jax.tree.map(lambda x: x[t], clip.links)
+    targets = clip.feedforward[t] + offset + balance_feedback(sim_link_state(state), ref, gains)
+    state = control_step(sim_config, sys, state, targets)
+    return state, sim_link_state(state).pos
+
+
 def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
                 ) -> np.ndarray:
     """Link positions (T, 13, 3) of the feed-forward (+ feedback) controller."""
+    no_offset = jnp.zeros(SKELETON.act_size)
 
     @jax.jit
     def rollout(gains):
-        def step(state, t):
-            ref = jax.tree.map(lambda x: x[t], clip.links)
-            targets = clip.feedforward[t] + balance_feedback(sim_link_state(state), ref, gains)
-            state = control_step(sim_config, sys, state, targets)
-            return state, sim_link_state(state).pos
-
         state = init(sim_config, sys, clip.q[0], clip.qd[0])
-        return jax.lax.scan(step, state, jnp.arange(clip.feedforward.shape[0]))[1]
+        return jax.lax.scan(
+            lambda s, t: controlled_step(sim_config, sys, clip, gains, s, t, no_offset),
+            state, jnp.arange(clip.feedforward.shape[0]))[1]
 
     return np.asarray(rollout(gains))
 
@@ -86,25 +93,19 @@ def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
 def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
                     samples: int, elites: int, key: jax.Array) -> np.ndarray:
     """Link positions (T', 13, 3) along the best elite's lineage, T' = whole segments."""
+    parent = np.arange(samples) % elites  # the elite each sample starts from
 
     @jax.jit
     def segment(states, offsets, t0):
-        parents = jax.tree.map(lambda x: x[jnp.arange(samples) % elites], states)
-
         def simulate(args):
             state, offset = args
-
-            def step(state, t):
-                ref = jax.tree.map(lambda x: x[t], clip.links)
-                targets = clip.feedforward[t] + offset + balance_feedback(
-                    sim_link_state(state), ref, gains)
-                state = control_step(sim_config, sys, state, targets)
-                return state, sim_link_state(state).pos
-
-            return jax.lax.scan(step, state, t0 + jnp.arange(SEGMENT))
+            return jax.lax.scan(
+                lambda s, t: controlled_step(sim_config, sys, clip, gains, s, t, offset),
+                state, t0 + jnp.arange(SEGMENT))
 
         # One sample after another: vmapped Brax rollouts are slower on two cores.
-        states, pos = jax.lax.map(simulate, (parents, offsets))
+        starts = jax.tree.map(lambda x: x[parent], states)
+        states, pos = jax.lax.map(simulate, (starts, offsets))
         ref = jax.tree.map(lambda x: x[t0 + SEGMENT], clip.links)
         costs = jax.vmap(lambda s: tracking_cost(sim_link_state(s), ref))(states)
         return states, pos, jnp.where(jnp.isfinite(costs), costs, jnp.inf)
@@ -112,19 +113,17 @@ def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceG
     start = init(sim_config, sys, clip.q[0], clip.qd[0])
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (elites, *x.shape)), start)
     offsets = jnp.zeros((elites, SKELETON.act_size))
-    lineage: list[np.ndarray] = [np.zeros((elites, 0, SKELETON.num_links, 3))]
+    lineage = np.zeros((elites, 0, SKELETON.num_links, 3))  # each elite's positions so far
     for k in tqdm(range(clip.feedforward.shape[0] // SEGMENT), desc="segments"):
         key, noise_key = jax.random.split(key)
-        parent = jnp.arange(samples) % elites
         proposals = 0.5 * offsets[parent] + OFFSET_NOISE * jax.random.normal(
             noise_key, (samples, SKELETON.act_size))
         new, pos, costs = segment(states, proposals, k * SEGMENT)
         best = np.argsort(np.asarray(costs))[:elites]
         states = jax.tree.map(functools.partial(jnp.take, indices=best, axis=0), new)
         offsets = proposals[best]
-        parents = np.asarray(parent)[best]
-        lineage = [np.concatenate([lineage[0][parents], np.asarray(pos)[best]], axis=1)]
-    return lineage[0][0]
+        lineage = np.concatenate([lineage[parent[best]], np.asarray(pos)[best]], axis=1)
+    return lineage[0]
 
 
 def main() -> None:
@@ -153,13 +152,15 @@ def main() -> None:
         start = time.perf_counter()
         pos = run()
         summary = tracking_summary(pos, ref_pos[: len(pos)])
-        summary["error_at_1s_m"] = float(np.linalg.norm(pos[29] - ref_pos[29], axis=-1).mean())
+        summary["error_at_1s_m"] = (float(np.linalg.norm(pos[29] - ref_pos[29], axis=-1).mean())
+                                    if len(pos) >= 30 else None)
         summary["wall_s"] = time.perf_counter() - start
         results[name] = summary
         fall = f"fell at {summary['first_fall_s']:.2f} s" if summary["fell"] else "no fall"
-        print(f"{args.clip} {name:12s} mean {summary['mean_error_m']:.3f} m  at 1 s "
-              f"{summary['error_at_1s_m']:.3f} m  {fall}  ({summary['wall_s']:.0f} s)",
-              flush=True)
+        at_1s = summary["error_at_1s_m"]
+        at_1s = "-" if at_1s is None else f"{at_1s:.3f} m"
+        print(f"{args.clip} {name:12s} mean {summary['mean_error_m']:.3f} m  at 1 s {at_1s}  "
+              f"{fall}  ({summary['wall_s']:.0f} s)", flush=True)
     if args.json:
         print(json.dumps({"clip": args.clip, "samples": args.samples, "elites": args.elites,
                           **results}))
