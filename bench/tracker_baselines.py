@@ -31,11 +31,10 @@ from core.character.skeleton import SKELETON
 from core.data.library import load_library
 from core.rotations import heading_angle, quat_rotate
 from core.sim.simulator import SimConfig, control_step, init, load_system
-from core.skills.balance import UP, BalanceGains, balance_feedback, wrap
+from core.skills.balance import NO_FEEDBACK, UP, BalanceGains, balance_feedback, wrap
 from core.skills.evaluate import reference, tracking_summary
 from core.skills.observation import LinkState
-from core.skills.tracker import sim_link_state
-from core.skills.warm_start import pd_feedforward_targets
+from core.skills.tracker import pd_feedforward_targets, sim_link_state
 
 SEGMENT = 3  # control steps per sampled offset (0.1 s, as in SAMCON)
 OFFSET_NOISE = 0.1  # [rad] per hinge, per sample
@@ -62,7 +61,7 @@ class Clip(NamedTuple):
 def load_clip(name: str, seconds: float) -> Clip:
     (q, qd, ref), own = reference(load_library(), name, round(seconds * 30) + 1)
     q, qd, links = q[:own], qd[:own], jax.tree.map(lambda x: x[:own], ref.links)
-    return Clip(q, qd, links, pd_feedforward_targets(q[1:], qd[1:]))
+    return Clip(q, qd, links, pd_feedforward_targets(q[1:, 7:], qd[1:, 6:]))
 
 
 def controlled_step(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
@@ -140,8 +139,7 @@ def main() -> None:
     sys = load_system(sim_config)
     clip = load_clip(args.clip, args.seconds)
     ref_pos = np.asarray(clip.links.pos[1:])
-    no_feedback = BalanceGains(0.0, 0.0, 0.0)
-    runs = {"feedforward": lambda: closed_loop(sim_config, sys, clip, no_feedback),
+    runs = {"feedforward": lambda: closed_loop(sim_config, sys, clip, NO_FEEDBACK),
             "balance": lambda: closed_loop(sim_config, sys, clip, BalanceGains())}
     if not args.no_sampling:
         runs["sampling"] = lambda: sampling_search(sim_config, sys, clip, BalanceGains(),

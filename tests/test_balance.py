@@ -3,24 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax.core import unfreeze
+from flax.traverse_util import flatten_dict, unflatten_dict
 
 from core.data.library import MotionLibrary
 from core.rotations import axis_angle_to_quat, heading_angle, quat_mul, quat_rotate, yaw_quat
 from core.sim.falls import has_fallen
 from core.sim.simulator import SimConfig, control_step, init, load_system
-from core.skills.balance import HIP, SIDES, BalanceGains, balance_feedback
+from core.skills.balance import ANKLE, HIP, SIDES, BalanceGains, balance_feedback
 from core.skills.evaluate import reference
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.observation import LinkState
 from core.skills.references import build_bank, normalizer_from_bank
-from core.skills.tracker import policy, sim_link_state
+from core.skills.tracker import pd_feedforward_targets, policy, sim_link_state
 from core.skills.train import init_params
-from core.skills.warm_start import pd_feedforward_targets
 
 GAINS = BalanceGains()
 ALL_STANCE, ALL_SWING = 10.0, -10.0  # stance heights [m] that make every foot one or the other
@@ -48,6 +50,16 @@ def hips(out: jax.Array, hinge: int) -> np.ndarray:
     return np.array([float(out[HIP[side] + hinge]) for side in SIDES])
 
 
+def ankles(out: jax.Array, hinge: int) -> np.ndarray:
+    """Both ankles' correction on hinge 0 (Z), 1 (X) or 2 (Y)."""
+    return np.array([float(out[ANKLE[side] + hinge]) for side in SIDES])
+
+
+def others(out: jax.Array, joints: dict[str, int], hinge: int) -> np.ndarray:
+    """Every correction but the given hinge of both legs' given joint."""
+    return np.delete(np.asarray(out), [joints[side] + hinge for side in SIDES])
+
+
 def test_no_error_means_no_correction(walk_frame):
     for height in (ALL_STANCE, ALL_SWING):
         np.testing.assert_allclose(balance_feedback(walk_frame, walk_frame, GAINS, height),
@@ -61,28 +73,38 @@ def test_stance_hips_turn_a_leaning_or_turned_pelvis_back(walk_frame):
     # then turns back), and nothing else moves. (Within 2%: the reference pelvis is not
     # quite upright, so the up axes differ by slightly less than sin(0.1).)
     np.testing.assert_allclose(hips(forward, 0), GAINS.torso * np.sin(0.1), rtol=0.02)
-    assert np.abs(np.delete(np.asarray(forward), [HIP[s] for s in SIDES])).max() < 0.01
+    assert np.abs(others(forward, HIP, 0)).max() < 0.01
     rolled = balance_feedback(turned_pelvis(walk_frame, (1, 0, 0), 0.1), walk_frame, GAINS,
                               ALL_STANCE)
     np.testing.assert_allclose(hips(rolled, 2), GAINS.torso * np.sin(0.1), rtol=0.02)
     turned = balance_feedback(turned_pelvis(walk_frame, (0, 0, 1), 0.2), walk_frame, GAINS,
                               ALL_STANCE)
     np.testing.assert_allclose(hips(turned, 1), GAINS.yaw * 0.2, rtol=1e-3)
-    # A swinging leg does not react to the pelvis's orientation.
-    np.testing.assert_allclose(balance_feedback(turned_pelvis(walk_frame, (0, 1, 0), 0.1),
-                                                walk_frame, GAINS, ALL_SWING), 0.0, atol=1e-6)
+    # A swinging leg's hip reacts to the tilt with its own gain, and not to the heading.
+    swinging = balance_feedback(turned_pelvis(walk_frame, (0, 1, 0), 0.1), walk_frame, GAINS,
+                                ALL_SWING)
+    np.testing.assert_allclose(hips(swinging, 0), GAINS.swing_torso * np.sin(0.1), rtol=0.02)
+    assert np.abs(others(swinging, HIP, 0)).max() < 0.01
+    turned_swinging = balance_feedback(turned_pelvis(walk_frame, (0, 0, 1), 0.2), walk_frame,
+                                       GAINS, ALL_SWING)
+    np.testing.assert_allclose(hips(turned_swinging, 1), 0.0, atol=1e-6)
 
 
-def test_swing_feet_step_towards_where_the_pelvis_is_going_too_fast(walk_frame):
+def test_swing_feet_step_and_stance_ankles_push_against_a_velocity_error(walk_frame):
     heading = yaw_quat(heading_angle(walk_frame.rot[0]))
-    for local, hinge, sign in (((1.0, 0.0, 0.0), 0, -1.0), ((0.0, 1.0, 0.0), 2, 1.0)):
+    for local, hip, ankle, gain in (((1.0, 0.0, 0.0), 0, 2, GAINS.ankle_pitch),
+                                    ((0.0, 1.0, 0.0), 2, 1, -GAINS.ankle_roll)):
         push = quat_rotate(heading, jnp.asarray(local, jnp.float32))
         fast = walk_frame._replace(vel=walk_frame.vel.at[0].add(push))
-        out = balance_feedback(fast, walk_frame, GAINS, ALL_SWING)
-        # forward (-Y swings the thigh forward) and to the left (+X) by velocity gain x 1 m/s
-        np.testing.assert_allclose(hips(out, hinge), sign * GAINS.velocity, rtol=1e-4)
-        assert np.allclose(balance_feedback(fast, walk_frame, GAINS, ALL_STANCE), 0.0,
-                           atol=1e-6)
+        swing = balance_feedback(fast, walk_frame, GAINS, ALL_SWING)
+        # 1 m/s too fast forward: -Y swings the thigh forward; to the left: +X
+        sign = -1.0 if hip == 0 else 1.0
+        np.testing.assert_allclose(hips(swing, hip), sign * GAINS.velocity, rtol=1e-4)
+        assert np.abs(others(swing, HIP, hip)).max() < 1e-6
+        # forward: toes down (+Y); to the left: the sole's left edge down (-X)
+        stance = balance_feedback(fast, walk_frame, GAINS, ALL_STANCE)
+        np.testing.assert_allclose(ankles(stance, ankle), gain, rtol=1e-4)
+        assert np.abs(others(stance, ANKLE, ankle)).max() < 1e-6
 
 
 def test_the_controller_adds_the_feedback_only_when_configured(library: MotionLibrary):
@@ -104,13 +126,50 @@ def test_the_controller_adds_the_feedback_only_when_configured(library: MotionLi
     np.testing.assert_allclose(with_feedback - plain, expected, atol=1e-5)
 
 
+def silenced(params: Any, skill: SkillConfig) -> Any:
+    """The params with the decoder's output layer zeroed: offsets of exactly zero."""
+    last = ("params", "decoder", f"Dense_{len(skill.hidden)}")
+    flat = flatten_dict(unfreeze(params))
+    return unflatten_dict({k: jnp.zeros_like(v) if k[:3] == last else v
+                           for k, v in flat.items()})
+
+
+def test_a_silent_residual_controller_is_the_feed_forward_controller(
+        library: MotionLibrary):
+    """With offsets on the feed-forward (`residual_on_feedforward`) and a decoder that says
+    nothing, the PD targets are q*_{t+1} + kd/kp qd*_{t+1} (+ the feedback); with offsets
+    on the current angles they are the current angles, far from it. A fresh network is
+    close to silent (its last layer starts small)."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    norm = normalizer_from_bank(bank)
+    sim_config = SimConfig(substeps=4)
+    sys = load_system(sim_config)
+    (q, qd, ref), _ = reference(library, "walk", 8)
+    state = init(sim_config, sys, q[5], qd[5])
+    target = jax.tree.map(lambda x: x[6], ref)
+    feedforward = pd_feedforward_targets(q[6, 7:], qd[6, 6:])
+    assert float(jnp.abs(feedforward - q[5, 7:]).max()) > 0.2
+    for feedback in (False, True):
+        skill = SkillConfig(hidden=(16,), latent=4, balance_feedback=feedback)
+        fresh = init_params(skill, seed=0)
+        extra = balance_feedback(sim_link_state(state), target.links) if feedback else 0.0
+        residual = SkillCVAE(replace(skill, residual_on_feedforward=True))
+        for params, tolerance in ((silenced(fresh, skill), 1e-5), (fresh, 0.15)):
+            np.testing.assert_allclose(
+                policy(residual, params, norm, state, target, None).pd_targets,
+                feedforward + extra, atol=tolerance)
+            np.testing.assert_allclose(
+                policy(SkillCVAE(skill), params, norm, state, target, None).pd_targets,
+                q[5, 7:] + extra, atol=tolerance)
+
+
 def test_feedback_keeps_feed_forward_pd_walking_longer(library: MotionLibrary):
     """Feed-forward PD alone falls within 1 s of walking (0.97 s); with the feedback the
-    character is still up at 1.5 s (it falls at 2.13 s, bench.tracker_baselines)."""
+    character is still up at 1.5 s (it falls at 3.03 s, bench.tracker_baselines)."""
     sim_config = SimConfig()
     sys = load_system(sim_config)
     (q, qd, ref), _ = reference(library, "walk", 46)
-    feedforward = pd_feedforward_targets(q[1:], qd[1:])
+    feedforward = pd_feedforward_targets(q[1:, 7:], qd[1:, 6:])
 
     @jax.jit
     def fell(scale):

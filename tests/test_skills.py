@@ -194,6 +194,6 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
     assert "--balance-weight 1 " in card
     assert "--lead-in 2 --action-scale 1.5 --balance-feedback --export" in card
-    assert "plus the hip balance feedback" in card
+    assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

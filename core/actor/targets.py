@@ -23,12 +23,13 @@ def plan_targets(q: np.ndarray) -> TrackTarget:
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     links = LinkState(f32(motion.link_pos), f32(motion.link_rot), f32(motion.link_vel),
                       f32(motion.link_ang_vel))
-    return TrackTarget(links, f32(motion.q[:, 7:]))
+    return TrackTarget(links, f32(motion.q[:, 7:]), f32(motion.qd[:, 6:]))
 
 
 def frame_at(target: TrackTarget, index: int) -> TrackTarget:
     """Frame `index` of a time-major TrackTarget."""
-    return TrackTarget(LinkState(*(x[index] for x in target.links)), target.joints[index])
+    return TrackTarget(LinkState(*(x[index] for x in target.links)), target.joints[index],
+                       target.rates[index])
 
 
 def waypoint_request(history: np.ndarray, flag_xy: np.ndarray, speed_m_s: float,

@@ -1,11 +1,13 @@
-"""Hand-written balance feedback through the hips, added to PD targets (docs/tracker.md).
+"""Hand-written balance feedback through the hips and ankles, added to PD targets
+(docs/tracker.md).
 
 Not in the paper. Plain PD tracking of a walk falls within a second: the pelvis tilts and,
 above all, yaws away from the reference (0.5 rad within 0.7 s) while the feet stay put.
-This feedback turns the pelvis back through the stance hips and places the swing foot
-against the pelvis's velocity error (SIMBICON's foot placement), from the simulated and
-reference link states of one frame. It doubles how long feed-forward PD keeps the walk up
-(`bench.tracker_baselines`) and is an option of the skill CVAE's controller
+This feedback turns the pelvis back through the stance hips (and, against the reaction,
+the swing hips), places the swing foot against the pelvis's velocity error (SIMBICON's
+foot placement) and tips the stance ankles against it (an ankle strategy), from the
+simulated and reference link states of one frame. It keeps feed-forward PD walking about
+twice as long (`bench.tracker_baselines`) and is an option of the skill CVAE's controller
 (`SkillConfig.balance_feedback`).
 """
 
@@ -24,6 +26,8 @@ SIDES = ("left", "right")
 # Index of each hip's first hinge among the 28 actions; its hinges are Y, Z, X in the pelvis
 # frame (the character faces +x, its left is +y).
 HIP = {side: SKELETON.q_slices[SKELETON.index(f"{side}_thigh")].start - 7 for side in SIDES}
+# Index of each ankle's first hinge; its hinges are Z, X, Y in the shin frame.
+ANKLE = {side: SKELETON.q_slices[SKELETON.index(f"{side}_foot")].start - 7 for side in SIDES}
 FOOT = {side: SKELETON.index(f"{side}_foot") for side in SIDES}
 UP = jnp.array([0.0, 0.0, 1.0])
 # [m] a reference foot whose origin (the ankle) is below this counts as planted: standing
@@ -34,11 +38,15 @@ STANCE_SOFTNESS = 0.005  # [m] width of the sigmoid between stance and swing
 
 
 class BalanceGains(NamedTuple):
-    """Feedback gains: the best of a 42-point grid on the walk (docs/tracker.md)."""
+    """Feedback gains, found by random search on first-fall times of five walks and turns
+    from the best of a 42-point grid over the first three (docs/tracker.md)."""
 
-    torso: float = 5.0  # stance hip pitch / roll per unit of pelvis up-axis error [rad]
-    velocity: float = 0.5  # swing hip per pelvis velocity error [rad / (m/s)]
-    yaw: float = 2.0  # stance hip yaw per pelvis heading error [rad / rad]
+    torso: float = 4.34  # stance hip pitch / roll per unit of pelvis up-axis error [rad]
+    velocity: float = 0.44  # swing hip per pelvis velocity error [rad / (m/s)]
+    yaw: float = 2.26  # stance hip yaw per pelvis heading error [rad / rad]
+    swing_torso: float = -0.43  # swing hip pitch / roll per unit of up-axis error [rad]
+    ankle_pitch: float = 0.27  # stance ankle pitch per forward velocity error [rad / (m/s)]
+    ankle_roll: float = 0.45  # stance ankle roll per sideways velocity error [rad / (m/s)]
 
 
 def wrap(angle: jax.Array) -> jax.Array:
@@ -47,6 +55,7 @@ def wrap(angle: jax.Array) -> jax.Array:
 
 
 DEFAULT_GAINS = BalanceGains()
+NO_FEEDBACK = BalanceGains(*(0.0 for _ in BalanceGains._fields))
 
 
 def balance_feedback(sim: LinkState, ref: LinkState, gains: BalanceGains = DEFAULT_GAINS,
@@ -57,7 +66,9 @@ def balance_feedback(sim: LinkState, ref: LinkState, gains: BalanceGains = DEFAU
     - Stance legs turn the pelvis back towards the reference's tilt and heading: with the
       foot planted, raising a hip angle by e turns the pelvis by -e about that hinge.
     - Swing legs move the foot towards where the pelvis is going too fast: forward is -Y,
-      left is +X.
+      left is +X; their hips also react to the tilt (`swing_torso`).
+    - Stance ankles push against the velocity error: toes down (+Y) when too fast forward,
+      the sole's edge on that side down when too fast sideways.
     """
     inverse_heading = quat_conj(yaw_quat(heading_angle(sim.rot[0])))
 
@@ -73,9 +84,10 @@ def balance_feedback(sim: LinkState, ref: LinkState, gains: BalanceGains = DEFAU
         stance = jax.nn.sigmoid((stance_height - ref.pos[FOOT[side], 2]) / STANCE_SOFTNESS)
         swing = 1.0 - stance
         y, z, x = HIP[side], HIP[side] + 1, HIP[side] + 2
-        out = out.at[y].add(stance * gains.torso * pitch_error
-                            - swing * gains.velocity * velocity_error[0])
-        out = out.at[x].add(stance * gains.torso * roll_error
-                            + swing * gains.velocity * velocity_error[1])
+        tilt = stance * gains.torso + swing * gains.swing_torso
+        out = out.at[y].add(tilt * pitch_error - swing * gains.velocity * velocity_error[0])
+        out = out.at[x].add(tilt * roll_error + swing * gains.velocity * velocity_error[1])
         out = out.at[z].add(stance * gains.yaw * yaw_error)
+        out = out.at[ANKLE[side] + 2].add(stance * gains.ankle_pitch * velocity_error[0])
+        out = out.at[ANKLE[side] + 1].add(-stance * gains.ankle_roll * velocity_error[1])
     return out

@@ -84,7 +84,8 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in"}
-SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback"}
+SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
+               "residual_on_feedforward": "--residual-on-feedforward"}
 
 
 def command_flags(progress: dict) -> str:
@@ -143,20 +144,13 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"--export {out_dir}`",
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
         "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
-        (f"- Started from the checkpoint {progress['init_from']} (its card: the warm start)"
-         if progress.get("init_from") else
-         f"- Warm start (core/skills/warm_start.py): {progress['train'].get('warm_start_steps', 0)}"
-         f" supervised steps, final RMS offset error {progress.get('warm_start_error_rad')} rad"),
+        _start_line(progress),
         f"- Data: motion library hash {progress['library_hash']} (all 40 clips, mirrored "
         "included; loops extended to "
         f"{progress['train']['loop_seconds']:g} s)",
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
         f"per {progress['sim']['control_hz']:g} Hz control step",
-        f"- Network: hidden {progress['skill']['hidden']}, latent {progress['skill']['latent']},"
-        f" KL weight {progress['skill']['kl_weight']}, PD target offsets up to"
-        f" {progress['skill']['action_scale']:g} rad"
-        + (", plus the hip balance feedback of core/skills/balance.py"
-           if progress["skill"].get("balance_feedback") else ""),
+        _network_line(progress["skill"]),
         "- Training metrics, mean of the last 50 iterations: "
         + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),
         "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`).",
@@ -164,3 +158,25 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         "![training curve](../../docs/images/tracker_training.png)",
     ]
     (out_dir / "card.md").write_text("\n".join(card) + "\n")
+
+
+def _start_line(progress: dict) -> str:
+    """The card's line on what the physics training started from."""
+    if progress.get("init_from"):
+        return f"- Started from the checkpoint {progress['init_from']} (its card: the warm start)"
+    if progress["skill"].get("residual_on_feedforward"):
+        return ("- No warm start: with offsets on the PD feed-forward, the fresh network is "
+                "the hand-written controller")
+    return (f"- Warm start (core/skills/warm_start.py): "
+            f"{progress['train'].get('warm_start_steps', 0)} supervised steps, final RMS "
+            f"offset error {progress.get('warm_start_error_rad')} rad")
+
+
+def _network_line(skill: dict) -> str:
+    """The card's line on the network and what its offsets are added to."""
+    base = ("the target's PD feed-forward" if skill.get("residual_on_feedforward")
+            else "the current joint angles")
+    return (f"- Network: hidden {skill['hidden']}, latent {skill['latent']}, KL weight "
+            f"{skill['kl_weight']}, PD target offsets up to {skill['action_scale']:g} rad on "
+            f"{base}" + (", plus the hip and ankle balance feedback of core/skills/balance.py"
+                         if skill.get("balance_feedback") else ""))

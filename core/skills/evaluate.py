@@ -76,7 +76,7 @@ def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]
     links = LinkState(f32(padded.link_pos), f32(padded.link_rot), f32(padded.link_vel),
                       f32(padded.link_ang_vel))
     q = f32(padded.q)
-    return (q, f32(padded.qd), reference_target(links, q)), min(own, frames)
+    return (q, f32(padded.qd), reference_target(links, q, f32(padded.qd))), min(own, frames)
 
 
 class ClipEvaluator:

@@ -36,6 +36,10 @@ class SkillConfig:
     # Add core/skills/balance.py's hand-written hip feedback to the PD targets (not in the
     # paper): the decoder then learns a residual on a controller that stays up longer.
     balance_feedback: bool = False
+    # Offsets on the target's PD feed-forward q*_{t+1} + kd/kp qd*_{t+1} instead of on the
+    # current angles (not in the paper): the untrained network is then the hand-written
+    # controller (which the warm start otherwise imitates, clipped to action_scale).
+    residual_on_feedforward: bool = False
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

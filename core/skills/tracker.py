@@ -2,7 +2,8 @@
 
     z_t  = encoder(sim state s_t, planned / reference state s*_{t+1})
     a_t  = decoder(s_t, z_t)                 PD targets = sim joint angles + a_t
-    s_t+1 = physics(s_t, a_t)                16 Brax substeps at 480 Hz
+                                             (or the target's PD feed-forward + a_t)
+    s_t+1 = physics(s_t, a_t)                8 Brax substeps at 240 Hz (docs/physics.md)
 
 Training, evaluation and the live actor all run this same function.
 """
@@ -14,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from core.character.skeleton import SKELETON
 from core.sim.simulator import (
     SimConfig,
     control_step,
@@ -23,8 +25,10 @@ from core.sim.simulator import (
     link_velocities,
 )
 from core.skills.balance import balance_feedback
-from core.skills.model import SkillCVAE, kl_to_standard_normal, reparameterize
+from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import LinkState, observe
+
+_KP, _KD, _ = SKELETON.hinge_gains
 
 
 class Normalizer(NamedTuple):
@@ -41,11 +45,19 @@ class TrackTarget(NamedTuple):
 
     links: LinkState  # world-frame link states (13, ...)
     joints: jax.Array  # (28,) [rad] hinge angles
+    rates: jax.Array  # (28,) [rad/s] hinge rates
 
 
-def reference_target(links: LinkState, q: jax.Array) -> TrackTarget:
-    """A TrackTarget from a reference frame's link states and its q (..., 35)."""
-    return TrackTarget(links, q[..., 7:])
+def reference_target(links: LinkState, q: jax.Array, qd: jax.Array) -> TrackTarget:
+    """A TrackTarget from a reference frame's link states, its q (..., 35) and qd (..., 34)."""
+    return TrackTarget(links, q[..., 7:], qd[..., 6:])
+
+
+def pd_feedforward_targets(joints: jax.Array, rates: jax.Array) -> jax.Array:
+    """PD targets (..., 28) [rad] that track hinge angles and rates (..., 28): the angle
+    plus (kd / kp) x the rate, so that at the reference state the PD torque
+    kp (q* - q) + kd (qd* - qd) tracks the reference velocity instead of braking to rest."""
+    return joints + jnp.asarray(_KD / _KP, jnp.float32) * rates
 
 
 class StepInfo(NamedTuple):
@@ -89,10 +101,20 @@ def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: 
     sim_in, target_in = normalized_inputs(norm, sim, target, q, qd)
     mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
     z = mean if key is None else reparameterize(key, mean, log_var)
-    targets = q[7:] + model.apply(params, sim_in, z, method=SkillCVAE.decode)
+    targets = offset_base(model.config, q, target) + model.apply(params, sim_in, z,
+                                                                 method=SkillCVAE.decode)
     if model.config.balance_feedback:
         targets = targets + balance_feedback(sim, target.links)
     return StepInfo(targets, z, kl_to_standard_normal(mean, log_var))
+
+
+def offset_base(config: SkillConfig, q: jax.Array, target: TrackTarget) -> jax.Array:
+    """(28,) [rad] what the decoder's offsets are added to: the current hinge angles, or
+    with `residual_on_feedforward` the target's PD feed-forward (then a zero decoder is
+    the hand-written controller, and the network learns a residual on it)."""
+    if config.residual_on_feedforward:
+        return pd_feedforward_targets(target.joints, target.rates)
+    return q[7:]
 
 
 def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
@@ -100,8 +122,10 @@ def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
     """PD targets (28,) [rad] for a given skill z (e.g. sampled from the prior)."""
     q, qd = humanoid_q(state), humanoid_qd(state)
     sim = sim_link_state(state)
-    sim_in, _ = normalized_inputs(norm, sim, TrackTarget(sim, q[7:]), q, qd)
-    return q[7:] + model.apply(params, sim_in, z, method=SkillCVAE.decode)
+    here = TrackTarget(sim, q[7:], qd[6:])
+    sim_in, _ = normalized_inputs(norm, sim, here, q, qd)
+    return offset_base(model.config, q, here) + model.apply(params, sim_in, z,
+                                                            method=SkillCVAE.decode)
 
 
 def track(sim_config: SimConfig, sys: Any, model: SkillCVAE, params: Any, norm: Normalizer,

@@ -138,7 +138,7 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
             t, z_key = inputs
             target = jax.tree.map(lambda x: x[t + 1], ref)
             moved, _ = track(sim_config, sys, model, params, norm, state,
-                             TrackTarget(target, q[t + 1, 7:]), z_key)
+                             TrackTarget(target, q[t + 1, 7:], qd[t + 1, 6:]), z_key)
             moved, _ = demo_replay(config, sim_config, sys, moved,
                                    mean_body_error(sim_link_state(moved), target), q[t + 1],
                                    qd[t + 1])
@@ -175,7 +175,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             key, z_key = jax.random.split(key)
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, info = track(sim_config, sys, model, params, norm, state,
-                                TrackTarget(target, q[t + 1, 7:]), z_key)
+                                TrackTarget(target, q[t + 1, 7:], qd[t + 1, 6:]), z_key)
             sim = sim_link_state(state)
             terms = tracking_terms(sim, target)
             error = mean_body_error(sim, target)
@@ -302,7 +302,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         saved = load_json(run_dir / "progress.json")
         for name in ("warm_start_error_rad", "warm_start_seconds", "init_from"):
             configs[name] = saved.get(name)
-    elif init_from is None and config.warm_start_steps > 0:
+    elif init_from is None and config.warm_start_steps > 0 and not skill.residual_on_feedforward:
         begin = time.perf_counter()
         params, error = warm_start(params, model, bank, norm, jax.random.PRNGKey(config.seed + 7),
                                    config.warm_start_steps, progress=progress)
@@ -359,6 +359,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="[rad] largest PD target offset from the current joint angles")
     parser.add_argument("--balance-feedback", action="store_true",
                         help="add core/skills/balance.py's hip feedback to the PD targets")
+    parser.add_argument("--residual-on-feedforward", action="store_true",
+                        help="decoder offsets on the target's PD feed-forward instead of on "
+                             "the current angles (no warm start then: a zero decoder is it)")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this exported checkpoint (e.g. to continue "
                              "the committed one)")
@@ -370,7 +373,8 @@ def main(argv: list[str] | None = None) -> None:
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
-                    balance_feedback=args.balance_feedback)
+                    balance_feedback=args.balance_feedback,
+                    residual_on_feedforward=args.residual_on_feedforward)
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults

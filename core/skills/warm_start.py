@@ -28,18 +28,16 @@ import optax
 from tqdm import tqdm
 
 from core.character.kinematics import forward_kinematics
-from core.character.skeleton import SKELETON
 from core.skills.model import SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import LinkState
 from core.skills.references import ReferenceBank, window_starts
-from core.skills.tracker import Normalizer, TrackTarget, normalized_inputs
-
-_KP, _KD, _ = SKELETON.hinge_gains
-
-
-def pd_feedforward_targets(q_next: jax.Array, qd_next: jax.Array) -> jax.Array:
-    """PD targets (..., 28) [rad] that track the reference angle and rate of the next frame."""
-    return q_next[..., 7:] + jnp.asarray(_KD / _KP, jnp.float32) * qd_next[..., 6:]
+from core.skills.tracker import (
+    Normalizer,
+    TrackTarget,
+    normalized_inputs,
+    offset_base,
+    pd_feedforward_targets,
+)
 
 
 def make_warm_start_loss(model: SkillCVAE, bank: ReferenceBank, norm: Normalizer,
@@ -51,12 +49,14 @@ def make_warm_start_loss(model: SkillCVAE, bank: ReferenceBank, norm: Normalizer
         q = bank.q[t].at[7:].add(angle_noise * jax.random.normal(noise_key, (28,)))
         pos, rot = forward_kinematics(q)
         sim = LinkState(pos, rot, bank.links.vel[t], bank.links.ang[t])
-        target = TrackTarget(jax.tree.map(lambda x: x[t + 1], bank.links), bank.q[t + 1, 7:])
+        target = TrackTarget(jax.tree.map(lambda x: x[t + 1], bank.links), bank.q[t + 1, 7:],
+                             bank.qd[t + 1, 6:])
         sim_in, target_in = normalized_inputs(norm, sim, target, q, bank.qd[t])
         mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
         z = reparameterize(z_key, mean, log_var)
         offsets = model.apply(params, sim_in, z, method=SkillCVAE.decode)
-        wanted = pd_feedforward_targets(bank.q[t + 1], bank.qd[t + 1]) - q[7:]
+        wanted = (pd_feedforward_targets(target.joints, target.rates)
+                  - offset_base(model.config, q, target))
         wanted = jnp.clip(wanted, -0.9 * model.config.action_scale, 0.9 * model.config.action_scale)
         squared = jnp.sum((offsets - wanted) ** 2)  # summed over joints: see module doc
         kl = kl_to_standard_normal(mean, log_var) / model.config.latent
