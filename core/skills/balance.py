@@ -6,9 +6,9 @@ above all, yaws away from the reference (0.5 rad within 0.7 s) while the feet st
 This feedback turns the pelvis back through the stance hips (and, against the reaction,
 the swing hips), places the swing foot against the pelvis's velocity error (SIMBICON's
 foot placement) and tips the stance ankles against it (an ankle strategy), from the
-simulated and reference link states of one frame. It keeps feed-forward PD walking about
-twice as long (`bench.tracker_baselines`) and is an option of the skill CVAE's controller
-(`SkillConfig.balance_feedback`).
+simulated and reference link states of one frame. It keeps feed-forward PD walking three
+times as long (0.97 -> 3.03 s, `bench.tracker_baselines`) and is an option of the skill
+CVAE's controller (`SkillConfig.balance_feedback`).
 """
 
 from __future__ import annotations
