@@ -61,7 +61,7 @@ class Clip(NamedTuple):
 def load_clip(name: str, seconds: float) -> Clip:
     (q, qd, ref), own = reference(load_library(), name, round(seconds * 30) + 1)
     q, qd, links = q[:own], qd[:own], jax.tree.map(lambda x: x[:own], ref.links)
-    return Clip(q, qd, links, pd_feedforward_targets(q[1:, 7:], qd[1:, 6:]))
+    return Clip(q, qd, links, pd_feedforward_targets(ref.joints[1:own], ref.rates[1:own]))
 
 
 def controlled_step(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
