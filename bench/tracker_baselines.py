@@ -5,7 +5,8 @@
 
 From the clip's first frame, with the simulation the tracker uses:
 - feedforward: PD targets q*_{t+1} + kd/kp qd*_{t+1}, what the warm start imitates.
-- balance: the same plus the hand-written balance feedback of core/skills/balance.py.
+- gravity: the same plus the gravity compensation of core/skills/support.py.
+- balance: feed-forward plus the hand-written balance feedback of core/skills/balance.py.
 - sampling: a SAMCON-style search (Liu et al. 2010) on top of `balance`: every 3 control
   steps, `samples` constant PD-target offsets (0.1 rad noise plus half the parent's offset)
   are simulated from the `elites` best states so far, and the `elites` with the lowest
@@ -30,10 +31,11 @@ from tqdm import tqdm
 from core.character.skeleton import SKELETON
 from core.data.library import load_library
 from core.rotations import heading_angle, quat_rotate
-from core.sim.simulator import SimConfig, control_step, init, load_system
+from core.sim.simulator import SimConfig, control_step, humanoid_q, init, load_system
 from core.skills.balance import NO_FEEDBACK, UP, BalanceGains, balance_feedback, wrap
 from core.skills.evaluate import reference, tracking_summary
 from core.skills.observation import LinkState
+from core.skills.support import gravity_offsets
 from core.skills.tracker import pd_feedforward_targets, sim_link_state
 
 SEGMENT = 3  # control steps per sampled offset (0.1 s, as in SAMCON)
@@ -64,32 +66,41 @@ def load_clip(name: str, seconds: float) -> Clip:
     return Clip(q, qd, links, pd_feedforward_targets(ref.joints[1:own], ref.rates[1:own]))
 
 
-def controlled_step(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
+class Controller(NamedTuple):
+    """What is added to the feed-forward PD targets."""
+
+    gains: BalanceGains = NO_FEEDBACK  # hand-written balance feedback
+    gravity: float = 0.0  # times the gravity-compensation offsets
+
+
+def controlled_step(sim_config: SimConfig, sys: Any, clip: Clip, controller: Controller,
                     state: Any, t: jax.Array, offset: jax.Array) -> tuple[Any, jax.Array]:
-    """One control step t -> t + 1: feed-forward + feedback + offset (28,) [rad]; returns
-    the new state and its link positions (13, 3)."""
+    """One control step t -> t + 1: feed-forward + feedback + gravity compensation + offset
+    (28,) [rad]; returns the new state and its link positions (13, 3)."""
     ref = jax.tree.map(lambda x: x[t], clip.links)
-    targets = clip.feedforward[t] + offset + balance_feedback(sim_link_state(state), ref, gains)
+    targets = (clip.feedforward[t] + offset
+               + balance_feedback(sim_link_state(state), ref, controller.gains)
+               + controller.gravity * gravity_offsets(humanoid_q(state)))
     state = control_step(sim_config, sys, state, targets)
     return state, sim_link_state(state).pos
 
 
-def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains
+def closed_loop(sim_config: SimConfig, sys: Any, clip: Clip, controller: Controller
                 ) -> np.ndarray:
-    """Link positions (T, 13, 3) of the feed-forward (+ feedback) controller."""
+    """Link positions (T, 13, 3) of the feed-forward (+ feedback, + gravity) controller."""
     no_offset = jnp.zeros(SKELETON.act_size)
 
     @jax.jit
-    def rollout(gains):
+    def rollout(controller):
         state = init(sim_config, sys, clip.q[0], clip.qd[0])
         return jax.lax.scan(
-            lambda s, t: controlled_step(sim_config, sys, clip, gains, s, t, no_offset),
+            lambda s, t: controlled_step(sim_config, sys, clip, controller, s, t, no_offset),
             state, jnp.arange(clip.feedforward.shape[0]))[1]
 
-    return np.asarray(rollout(gains))
+    return np.asarray(rollout(controller))
 
 
-def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceGains,
+def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, controller: Controller,
                     samples: int, elites: int, key: jax.Array) -> np.ndarray:
     """Link positions (T', 13, 3) along the best elite's lineage, T' = whole segments."""
     parent = np.arange(samples) % elites  # the elite each sample starts from
@@ -99,7 +110,7 @@ def sampling_search(sim_config: SimConfig, sys: Any, clip: Clip, gains: BalanceG
         def simulate(args):
             state, offset = args
             return jax.lax.scan(
-                lambda s, t: controlled_step(sim_config, sys, clip, gains, s, t, offset),
+                lambda s, t: controlled_step(sim_config, sys, clip, controller, s, t, offset),
                 state, t0 + jnp.arange(SEGMENT))
 
         # One sample after another: vmapped Brax rollouts are slower on two cores.
@@ -139,10 +150,12 @@ def main() -> None:
     sys = load_system(sim_config)
     clip = load_clip(args.clip, args.seconds)
     ref_pos = np.asarray(clip.links.pos[1:])
-    runs = {"feedforward": lambda: closed_loop(sim_config, sys, clip, NO_FEEDBACK),
-            "balance": lambda: closed_loop(sim_config, sys, clip, BalanceGains())}
+    balance = Controller(gains=BalanceGains())
+    runs = {"feedforward": lambda: closed_loop(sim_config, sys, clip, Controller()),
+            "gravity": lambda: closed_loop(sim_config, sys, clip, Controller(gravity=1.0)),
+            "balance": lambda: closed_loop(sim_config, sys, clip, balance)}
     if not args.no_sampling:
-        runs["sampling"] = lambda: sampling_search(sim_config, sys, clip, BalanceGains(),
+        runs["sampling"] = lambda: sampling_search(sim_config, sys, clip, balance,
                                                    args.samples, args.elites,
                                                    jax.random.PRNGKey(args.seed))
     results = {}
