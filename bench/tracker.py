@@ -2,8 +2,11 @@
 
 Every library clip from its first frame (cyclic clips looped to 10 s), without and with the
 paper's perturbation (a 2 kg box every second) on the locomotion clips; 5 s of random skills
-from standing; tracking cost. Prints a table; with --json the last line is one JSON object.
-Results are recorded in docs/tracker.md.
+from standing; tracking cost. Fall times of single rollouts are chaotic in the start state
+(docs/tracker.md, session 7): `--starts N` also tracks each locomotion clip from N - 1
+first frames with 0.01 rad of joint noise and reports the mean first fall over all starts
+(a run that stays up counts its length). Prints a table; with --json the last line is one
+JSON object. Results are recorded in docs/tracker.md.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import LOCOMOTION, ClipEvaluator, random_skills, tracking_speed
 
+START_NOISE = 0.01  # [rad] joint noise of the extra starts (--starts)
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -28,6 +33,9 @@ def main() -> None:
                         help="perturbed runs per locomotion clip")
     parser.add_argument("--quick", action="store_true",
                         help="base clips only, 2 perturbed runs (stated in the output)")
+    parser.add_argument("--starts", type=int, default=1,
+                        help="starts per locomotion clip for the mean first fall (the first "
+                             "exact, the others with 0.01 rad of joint noise)")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="checkpoint directory (default: the committed one)")
     args = parser.parse_args()
@@ -47,6 +55,17 @@ def main() -> None:
     for name in names:
         per_clip[name] = plain.run(library, name)
         show(name, per_clip[name])
+    first_falls = {}  # [s] per locomotion clip, one per start
+    for name in names:
+        if name.removesuffix("_mirror") not in LOCOMOTION:
+            continue
+        noisy = [plain.run(library, name, seed=k, joint_noise=START_NOISE)
+                 for k in range(1, args.starts)]
+        first_falls[name] = [r["first_fall_s"] if r["fell"] else r["seconds"]
+                             for r in (per_clip[name], *noisy)]
+        if args.starts > 1:
+            print(f"{name:28s} first falls {np.round(first_falls[name], 2).tolist()} s",
+                  flush=True)
     perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
     perturbed, perturbed_falls = {}, 0
     for clip in LOCOMOTION:
@@ -60,6 +79,8 @@ def main() -> None:
         "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
         "locomotion_mean_error_m": float(np.mean([r["mean_error_m"] for r in loco])),
         "locomotion_falls": int(sum(r["fell"] for r in loco)),
+        "locomotion_first_fall_mean_s": float(np.mean(list(first_falls.values()))),
+        "starts": args.starts,
         "perturbed_locomotion_falls": perturbed_falls,
         "perturbed_runs": runs * len(LOCOMOTION),
         "perturbed": perturbed,

@@ -86,11 +86,17 @@ class ClipEvaluator:
         self.frames = round(EVAL_SECONDS * 30) + 1
         self.rollout = make_rollout(tracker, perturbation)
 
-    def run(self, library: MotionLibrary, name: str, seed: int = 0) -> dict[str, float]:
+    def run(self, library: MotionLibrary, name: str, seed: int = 0, joint_noise: float = 0.0
+            ) -> dict[str, float]:
         """Mean and max body-position error [m] over the clip, whether it fell and when
-        (first_fall_s [s] from the start, None when it did not)."""
+        (first_fall_s [s] from the start, None when it did not). `joint_noise` [rad]: the
+        standard deviation of noise on the first frame's hinge angles, drawn from `seed`
+        (which also seeds the boxes' throws)."""
         (q, qd, ref), own = reference(library, name, self.frames)
-        pos = np.asarray(self.rollout(q[0], qd[0], ref, jax.random.PRNGKey(seed)))[: own - 1]
+        key = jax.random.PRNGKey(seed)
+        noise = jax.random.normal(jax.random.fold_in(key, 1), (q.shape[1] - 7,))
+        q0 = q[0].at[7:].add(joint_noise * noise)
+        pos = np.asarray(self.rollout(q0, qd[0], ref, key))[: own - 1]
         return {**tracking_summary(pos, np.asarray(ref.links.pos[1:own])),
                 "seconds": (own - 1) / 30.0}
 
