@@ -55,10 +55,9 @@ def main() -> None:
     for name in names:
         per_clip[name] = plain.run(library, name)
         show(name, per_clip[name])
+    loco_names = [n for n in names if n.removesuffix("_mirror") in LOCOMOTION]
     first_falls = {}  # [s] per locomotion clip, one per start
-    for name in names:
-        if name.removesuffix("_mirror") not in LOCOMOTION:
-            continue
+    for name in loco_names:
         noisy = [plain.run(library, name, seed=k, joint_noise=START_NOISE)
                  for k in range(1, args.starts)]
         first_falls[name] = [r["first_fall_s"] if r["fell"] else r["seconds"]
@@ -74,7 +73,7 @@ def main() -> None:
         perturbed[clip] = {"runs": runs, "falls": falls}
         perturbed_falls += falls
         print(f"perturbed {clip:18s} falls {falls}/{runs}", flush=True)
-    loco = [per_clip[n] for n in names if n.removesuffix("_mirror") in LOCOMOTION]
+    loco = [per_clip[n] for n in loco_names]
     result = {
         "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
         "locomotion_mean_error_m": float(np.mean([r["mean_error_m"] for r in loco])),

@@ -12,10 +12,10 @@ from core.character.skeleton import SKELETON
 from core.rotations import quat_rotate
 from core.sim.simulator import SimConfig, control_step, humanoid_q, init, load_system
 from core.skills.support import (
+    FEET,
     GRAVITY,
     LEFT,
     LINK_MASS,
-    RIGHT,
     centres_of_mass,
     floor_forces,
     gravity_offsets,
@@ -58,8 +58,7 @@ def crouch(depth: float) -> jax.Array:
 
 def world_points(q: jax.Array, local: jax.Array) -> jax.Array:
     pos, rot = forward_kinematics(q)
-    feet = jnp.array([LEFT, RIGHT])
-    return pos[feet] + quat_rotate(rot[feet], local)
+    return pos[FEET] + quat_rotate(rot[FEET], local)
 
 
 def body_com(q: jax.Array) -> np.ndarray:

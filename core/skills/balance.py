@@ -49,6 +49,11 @@ class BalanceGains(NamedTuple):
     ankle_roll: float = 0.45  # stance ankle roll per sideways velocity error [rad / (m/s)]
 
 
+def planted(foot_height: jax.Array, stance_height: float = STANCE_FOOT_HEIGHT) -> jax.Array:
+    """0..1, how planted a foot is from its origin's (the ankle's) height [m]."""
+    return jax.nn.sigmoid((stance_height - foot_height) / STANCE_SOFTNESS)
+
+
 def wrap(angle: jax.Array) -> jax.Array:
     """Angle [rad] in (-pi, pi]."""
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
@@ -81,7 +86,7 @@ def balance_feedback(sim: LinkState, ref: LinkState, gains: BalanceGains = DEFAU
     velocity_error = quat_rotate(inverse_heading, sim.vel[0] - ref.vel[0])
     out = jnp.zeros(SKELETON.act_size)
     for side in SIDES:
-        stance = jax.nn.sigmoid((stance_height - ref.pos[FOOT[side], 2]) / STANCE_SOFTNESS)
+        stance = planted(ref.pos[FOOT[side], 2], stance_height)
         swing = 1.0 - stance
         y, z, x = HIP[side], HIP[side] + 1, HIP[side] + 2
         tilt = stance * gains.torso + swing * gains.swing_torso

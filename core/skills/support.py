@@ -19,7 +19,7 @@ the torques that hold the body over the foot. Both feet down: they share the wei
 where the centre of mass lies between them, each near its own sole, so that the floor's
 forces and the weight exert no net moment. In flight nothing needs
 holding: the torques fade with the feet's contact. A foot is planted while its ankle is
-below `STANCE_FOOT_HEIGHT` (smoothly), measured on the simulated character.
+below balance.py's `STANCE_FOOT_HEIGHT` (`planted`), measured on the simulated character.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 from core.character.kinematics import forward_kinematics
 from core.character.skeleton import SKELETON
 from core.rotations import quat_conj, quat_rotate
-from core.skills.balance import FOOT, STANCE_FOOT_HEIGHT, STANCE_SOFTNESS
+from core.skills.balance import FOOT, planted
 
 GRAVITY = 9.81  # [m/s^2]
 LINK_MASS = np.array([sum(g.mass for g in link.geoms) for link in SKELETON.links])  # (13,) [kg]
@@ -40,6 +40,7 @@ LINK_COM = np.array([np.sum([g.mass * np.asarray(g.pos) for g in link.geoms], ax
                      / sum(g.mass for g in link.geoms) for link in SKELETON.links])
 HINGE_KP = np.asarray(SKELETON.hinge_gains[0])  # (28,) [N m / rad]
 LEFT, RIGHT = FOOT["left"], FOOT["right"]
+FEET = np.array([LEFT, RIGHT])
 
 
 def centres_of_mass(pos: jax.Array, rot: jax.Array) -> jax.Array:
@@ -56,10 +57,9 @@ def floor_forces(q: jax.Array) -> tuple[jax.Array, jax.Array]:
     mass = jnp.asarray(LINK_MASS, q.dtype)
     body_com = jnp.sum(mass[:, None] * com, axis=0) / jnp.sum(mass)
     weight = GRAVITY * jnp.sum(mass)
-    left, right = (jax.nn.sigmoid((STANCE_FOOT_HEIGHT - pos[f, 2]) / STANCE_SOFTNESS)
-                   for f in (LEFT, RIGHT))
+    left, right = planted(pos[LEFT, 2]), planted(pos[RIGHT, 2])
     # Both down: the weight splits by where the centre of mass projects between the soles.
-    sole = com[jnp.array([LEFT, RIGHT])].at[:, 2].set(0.0)
+    sole = com[FEET].at[:, 2].set(0.0)
     across = sole[0, :2] - sole[1, :2]
     to_left = jnp.clip(jnp.dot(body_com[:2] - sole[1, :2], across)
                        / jnp.maximum(jnp.dot(across, across), 1e-6), 0.0, 1.0)
@@ -71,8 +71,7 @@ def floor_forces(q: jax.Array) -> tuple[jax.Array, jax.Array]:
     shares = forces / jnp.maximum(jnp.sum(forces), 1e-6)
     shift = body_com.at[2].set(0.0) - jnp.sum(shares[:, None] * sole, axis=0)
     points = sole + shift
-    feet = jnp.array([LEFT, RIGHT])
-    local = quat_rotate(quat_conj(rot[feet]), points - pos[feet])
+    local = quat_rotate(quat_conj(rot[FEET]), points - pos[FEET])
     return forces, local
 
 
@@ -81,13 +80,12 @@ def gravity_torques(q: jax.Array) -> jax.Array:
     carrying the body."""
     forces, local = jax.lax.stop_gradient(floor_forces(q))
     mass = jnp.asarray(LINK_MASS, q.dtype)
-    feet = jnp.array([LEFT, RIGHT])
     supported = jnp.sum(forces) / (GRAVITY * jnp.sum(mass))  # 0 in flight, 1 on the floor
 
     def potential(hinges):
         pos, rot = forward_kinematics(q.at[7:].set(hinges))
         links = GRAVITY * jnp.sum(mass * centres_of_mass(pos, rot)[:, 2])
-        contacts = pos[feet] + quat_rotate(rot[feet], local)
+        contacts = pos[FEET] + quat_rotate(rot[FEET], local)
         return supported * links - jnp.sum(forces * contacts[:, 2])
 
     return jax.grad(potential)(q[7:])
