@@ -39,8 +39,9 @@ bench-character: $(INSTALLED)
 
 # The committed recipe (checkpoints/tracker/card.md): 75 iterations, 9-13 min on 2 cores.
 train-tracker: $(INSTALLED)
-	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback \
-		--learning-rate 1e-4 --iterations 75 --run-dir runs/tracker --export checkpoints/tracker
+	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback --feedback-on-current \
+		--pos-weight 0.2 --pose-weight 1.0 --learning-rate 1e-4 --iterations 75 \
+		--run-dir runs/tracker --export checkpoints/tracker
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

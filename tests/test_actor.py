@@ -56,6 +56,9 @@ def test_plan_targets_follow_the_plan():
     np.testing.assert_allclose(targets.joints, q[:, 7:])
     np.testing.assert_allclose(targets.links.pos[:, 0], q[:, :3], atol=1e-6)
     np.testing.assert_allclose(targets.links.vel[:, :, 0], 0.9, atol=1e-4)  # 0.03 m x 30 fps
+    # Entry i is stepped to from plan frame i - 1, whose links the balance feedback reads.
+    np.testing.assert_allclose(targets.current.pos[1:, 0], q[:-1, :3], atol=1e-6)
+    np.testing.assert_allclose(targets.current.pos[0, 0], q[0, :3], atol=1e-6)
     bending = q.copy()
     bending[:, 7 + 17] = -0.02 * np.arange(10)  # the right knee bends at 0.6 rad/s
     np.testing.assert_allclose(plan_targets(bending).rates[:, 17], -0.6, atol=1e-5)

@@ -117,29 +117,38 @@ def test_the_controller_adds_the_feedback_only_when_configured(library: MotionLi
     (q, qd, ref), _ = reference(library, "walk", 3)
     state = init(sim_config, sys, q[0].at[3:7].set(jnp.array([0.995, 0.0, 0.0998, 0.0])),
                  qd[0])  # pelvis pitched forward by 0.2 rad
-    target = jax.tree.map(lambda x: x[1], ref)
+    target = jax.tree.map(lambda x: x[2], ref)  # step 1 -> 2
+    # The target of step t -> t + 1 carries the reference of frame t for the feedback.
+    np.testing.assert_array_equal(target.current.rot, ref.links.rot[1])
     plain = policy(SkillCVAE(skill), params, norm, state, target, None).pd_targets
-    with_feedback = policy(SkillCVAE(replace(skill, balance_feedback=True)), params, norm,
-                           state, target, None).pd_targets
-    expected = balance_feedback(sim_link_state(state), target.links)
-    assert float(jnp.abs(expected).max()) > 0.1
-    np.testing.assert_allclose(with_feedback - plain, expected, atol=1e-5)
+    sim = sim_link_state(state)
+    for on_current, ref_frame in ((False, target.links), (True, target.current)):
+        feedback = replace(skill, balance_feedback=True, feedback_on_current=on_current)
+        with_feedback = policy(SkillCVAE(feedback), params, norm, state, target,
+                               None).pd_targets
+        expected = balance_feedback(sim, ref_frame)
+        assert float(jnp.abs(expected).max()) > 0.1
+        np.testing.assert_allclose(with_feedback - plain, expected, atol=1e-5)
+    # The two instants ask for different corrections (the walk moves 1.4 m/s).
+    assert float(jnp.abs(balance_feedback(sim, target.links)
+                         - balance_feedback(sim, target.current)).max()) > 1e-3
 
 
-def silenced(params: Any, skill: SkillConfig) -> Any:
-    """The params with the decoder's output layer zeroed: offsets of exactly zero."""
-    last = ("params", "decoder", f"Dense_{len(skill.hidden)}")
+def decoder_output_kernel(params: Any, skill: SkillConfig) -> tuple[tuple[str, ...], Any]:
+    """The flattened params and the key of the decoder's output-layer kernel."""
     flat = flatten_dict(unfreeze(params))
-    return unflatten_dict({k: jnp.zeros_like(v) if k[:3] == last else v
-                           for k, v in flat.items()})
+    key = ("params", "decoder", f"Dense_{len(skill.hidden)}", "kernel")
+    assert key in flat
+    return key, flat
 
 
-def test_a_silent_residual_controller_is_the_feed_forward_controller(
+def test_a_fresh_residual_controller_is_the_feed_forward_controller(
         library: MotionLibrary):
-    """With offsets on the feed-forward (`residual_on_feedforward`) and a decoder that says
-    nothing, the PD targets are q*_{t+1} + kd/kp qd*_{t+1} (+ the feedback); with offsets
-    on the current angles they are the current angles, far from it. A fresh network is
-    close to silent (its last layer starts small)."""
+    """With offsets on the feed-forward (`residual_on_feedforward`), a fresh network (its
+    decoder's last layer starts at zero) gives the PD targets q*_{t+1} + kd/kp qd*_{t+1}
+    (+ the feedback) exactly, and a decoder output layer with small random weights would
+    not; with offsets on the current angles (last layer small, not zero), close to the
+    current angles, far from the feed-forward."""
     bank = build_bank(library, loop_seconds=3.0, names=("walk",))
     norm = normalizer_from_bank(bank)
     sim_config = SimConfig(substeps=4)
@@ -151,16 +160,22 @@ def test_a_silent_residual_controller_is_the_feed_forward_controller(
     assert float(jnp.abs(feedforward - q[5, 7:]).max()) > 0.2
     for feedback in (False, True):
         skill = SkillConfig(hidden=(16,), latent=4, balance_feedback=feedback)
-        fresh = init_params(skill, seed=0)
         extra = balance_feedback(sim_link_state(state), target.links) if feedback else 0.0
-        residual = SkillCVAE(replace(skill, residual_on_feedforward=True))
-        for params, tolerance in ((silenced(fresh, skill), 1e-5), (fresh, 0.15)):
-            np.testing.assert_allclose(
-                policy(residual, params, norm, state, target, None).pd_targets,
-                feedforward + extra, atol=tolerance)
-            np.testing.assert_allclose(
-                policy(SkillCVAE(skill), params, norm, state, target, None).pd_targets,
-                q[5, 7:] + extra, atol=tolerance)
+        on_current = init_params(skill, seed=0)
+        np.testing.assert_allclose(
+            policy(SkillCVAE(skill), on_current, norm, state, target, None).pd_targets,
+            q[5, 7:] + extra, atol=0.15)
+        residual_skill = replace(skill, residual_on_feedforward=True)
+        residual = SkillCVAE(residual_skill)
+        fresh = init_params(residual_skill, seed=0)
+        np.testing.assert_allclose(
+            policy(residual, fresh, norm, state, target, None).pd_targets,
+            feedforward + extra, atol=1e-5)
+        key, flat = decoder_output_kernel(fresh, skill)
+        noisy = unflatten_dict({**flat, key: 0.1 * jax.random.normal(
+            jax.random.PRNGKey(1), flat[key].shape)})
+        moved = policy(residual, noisy, norm, state, target, None).pd_targets
+        assert float(jnp.abs(moved - feedforward - extra).max()) > 1e-3
 
 
 def test_feedback_keeps_feed_forward_pd_walking_longer(library: MotionLibrary):

@@ -26,6 +26,7 @@ from core.skills.train import (
     make_lead_in,
     make_optimizer,
     make_rollout_loss,
+    pose_error,
     train,
 )
 from core.skills.warm_start import warm_start
@@ -86,6 +87,29 @@ def test_balance_error_is_height_drop_plus_tilt_of_the_pelvis_up_axis():
     # Other links and the heading do not count.
     spun = ref._replace(pos=ref.pos.at[5].add(1.0), rot=ref.rot.at[0].set(yaw_quat(1.0)))
     assert float(balance_error(spun, ref)) == pytest.approx(0.0, abs=2e-3)
+
+
+def test_pose_error_ignores_where_the_body_is_and_which_way_it_faces(library: MotionLibrary):
+    walk = library.motion("walk")
+
+    def frame(k: int) -> LinkState:
+        return LinkState(*(jnp.asarray(x[k], jnp.float32) for x in (
+            walk.link_pos, walk.link_rot, walk.link_vel, walk.link_ang_vel)))
+
+    ref = frame(10)
+    spin = jnp.asarray(yaw_quat(np.array(2.0)), jnp.float32)
+    r = jnp.broadcast_to(spin, ref.rot.shape)
+    elsewhere = ref._replace(pos=quat_rotate(r, ref.pos) + jnp.array([4.0, 1.0, 0.0]),
+                             rot=quat_mul(r, ref.rot))
+    assert float(pose_error(elsewhere, ref)) == pytest.approx(0.0, abs=2e-3)
+    # The body 0.2 m to the side: the world position term sees it, the pose term does not.
+    aside = ref._replace(pos=ref.pos + jnp.array([0.0, 0.2, 0.0]))
+    assert float(pose_error(aside, ref)) == pytest.approx(0.0, abs=2e-3)
+    # Only the right forearm 0.1 m out of place: RMS over 13 links x 3 axes.
+    hand = ref._replace(pos=ref.pos.at[4].add(jnp.array([0.1, 0.0, 0.0])))
+    assert float(pose_error(hand, ref)) == pytest.approx(0.1 / np.sqrt(39), rel=0.02)
+    # Another instant of the walk is another pose.
+    assert float(pose_error(frame(25), ref)) > 0.02
 
 
 @pytest.fixture(scope="module")
@@ -178,21 +202,22 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
 
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
-                     checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2)
+                     checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
+                     pose_weight=0.5)
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
     train(config, skill, FAST_SIM, tmp_path, progress=False)
     resumed = train(replace(config, iterations=3), skill, FAST_SIM, tmp_path, progress=False)
     assert resumed.iteration == 3
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [1, 2, 3]
-    for name in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "body_error_m",
-                 "replay_rate", "grad_norm"):
+    for name in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "pose",
+                 "body_error_m", "replay_rate", "grad_norm"):
         assert all(np.isfinite(r[name]) for r in log), name
     # The exported card's command reproduces the run's non-default settings.
     export_checkpoint(tmp_path, tmp_path / "export", curve_png=tmp_path / "curve.png")
     card = (tmp_path / "export" / "card.md").read_text()
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
-    assert "--balance-weight 1 " in card
+    assert "--balance-weight 1 --pose-weight 0.5 " in card
     assert "--lead-in 2 --action-scale 1.5 --balance-feedback --export" in card
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card

@@ -9,27 +9,28 @@ from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
 
 from core.data.motion import Motion
 from core.planner.features import CanonicalFrame
 from core.skills.observation import LinkState
-from core.skills.tracker import TrackTarget
+from core.skills.tracker import TrackTarget, reference_target
 
 
 def plan_targets(q: np.ndarray) -> TrackTarget:
-    """TrackTarget with a leading time axis (T, ...) float32 for a world-frame plan q (T, 35)."""
+    """TrackTarget with a leading time axis (T, ...) float32 for a world-frame plan q (T, 35)
+    (entry i asks for plan frame i from frame i - 1, `reference_target`)."""
     motion = Motion("plan", np.asarray(q, np.float64))
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     links = LinkState(f32(motion.link_pos), f32(motion.link_rot), f32(motion.link_vel),
                       f32(motion.link_ang_vel))
-    return TrackTarget(links, f32(motion.q[:, 7:]), f32(motion.qd[:, 6:]))
+    return reference_target(links, f32(motion.q), f32(motion.qd))
 
 
 def frame_at(target: TrackTarget, index: int) -> TrackTarget:
     """Frame `index` of a time-major TrackTarget."""
-    return TrackTarget(LinkState(*(x[index] for x in target.links)), target.joints[index],
-                       target.rates[index])
+    return jax.tree.map(lambda x: x[index], target)
 
 
 def waypoint_request(history: np.ndarray, flag_xy: np.ndarray, speed_m_s: float,

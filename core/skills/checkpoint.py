@@ -83,8 +83,10 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 # Training settings that `core.skills.train` takes as flags, by their TrainConfig names.
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
+               "pos_weight": "--pos-weight", "pose_weight": "--pose-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
+               "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
 
 
@@ -126,8 +128,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
     log = [latest[i] for i in sorted(latest) if i <= progress["iteration"]]
     tail = log[-50:]
     final = {k: float(np.mean([r[k] for r in tail]))
-             for k in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "body_error_m",
-                       "replay_rate") if all(k in r for r in tail)}
+             for k in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "pose",
+                       "body_error_m", "replay_rate") if all(k in r for r in tail)}
     # A run continued from an exported checkpoint carries the wall time spent before it.
     wall = (float(sum(r["seconds"] for r in log)) + progress.get("earlier_wall_seconds", 0.0)
             + (progress.get("warm_start_seconds") or 0.0))
@@ -176,7 +178,9 @@ def _network_line(skill: dict) -> str:
     """The card's line on the network and what its offsets are added to."""
     base = ("the target's PD feed-forward" if skill.get("residual_on_feedforward")
             else "the current joint angles")
+    instant = "t" if skill.get("feedback_on_current") else "t + 1, the target"
     return (f"- Network: hidden {skill['hidden']}, latent {skill['latent']}, KL weight "
             f"{skill['kl_weight']}, PD target offsets up to {skill['action_scale']:g} rad on "
             f"{base}" + (", plus the hip and ankle balance feedback of core/skills/balance.py"
+                         f" (against the reference of frame {instant})"
                          if skill.get("balance_feedback") else ""))

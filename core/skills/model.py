@@ -36,6 +36,9 @@ class SkillConfig:
     # Add core/skills/balance.py's hand-written hip feedback to the PD targets (not in the
     # paper): the decoder then learns a residual on a controller that stays up longer.
     balance_feedback: bool = False
+    # The feedback compares with the reference of the present instant (frame t) instead of
+    # the target frame t + 1 (checkpoints before session 9 did the latter).
+    feedback_on_current: bool = False
     # Offsets on the target's PD feed-forward q*_{t+1} + kd/kp qd*_{t+1} instead of on the
     # current angles (not in the paper): the untrained network is then the hand-written
     # controller (which the warm start otherwise imitates, clipped to action_scale).
@@ -51,18 +54,21 @@ class SkillConfig:
         return cls(**data)
 
 
+SMALL_INIT = nn.initializers.variance_scaling(0.01, "fan_in", "truncated_normal")
+
+
 class MLP(nn.Module):
-    """ELU MLP; the last layer starts small so initial outputs are near zero."""
+    """ELU MLP whose last layer starts small (or at zero) so initial outputs are near zero."""
 
     hidden: tuple[int, ...]
     out: int
+    output_init: nn.initializers.Initializer = SMALL_INIT
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
             x = nn.elu(nn.Dense(width)(x))
-        return nn.Dense(self.out, kernel_init=nn.initializers.variance_scaling(
-            0.01, "fan_in", "truncated_normal"))(x)
+        return nn.Dense(self.out, kernel_init=self.output_init)(x)
 
 
 class SkillCVAE(nn.Module):
@@ -72,7 +78,12 @@ class SkillCVAE(nn.Module):
 
     def setup(self) -> None:
         self.encoder = MLP(self.config.hidden, 2 * self.config.latent)
-        self.decoder = MLP(self.config.hidden, JOINTS)
+        # With `residual_on_feedforward` the decoder starts silent, offsets of exactly zero:
+        # the hand-written controller, which a small random start made fall 0.28 s sooner
+        # (docs/tracker.md, session 9). Its last layer still gets gradients.
+        self.decoder = MLP(self.config.hidden, JOINTS,
+                           nn.initializers.zeros if self.config.residual_on_feedforward
+                           else SMALL_INIT)
 
     def encode(self, sim: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Posterior mean and log-variance (..., latent) from normalised sim (..., 251) and

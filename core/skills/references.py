@@ -61,7 +61,7 @@ def normalizer_from_bank(bank: ReferenceBank) -> Normalizer:
     a well-tracking character is in), with a floor on the std for constant features."""
     sim = jax.tree.map(lambda x: x[:-1], bank.links)
     target = TrackTarget(jax.tree.map(lambda x: x[1:], bank.links), bank.q[1:, 7:],
-                         bank.qd[1:, 6:])
+                         bank.qd[1:, 6:], sim)
     sim_in, target_in = jax.vmap(sim_features)(sim, target, bank.q[:-1], bank.qd[:-1])
 
     def stats(x: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from core.character.skeleton import SKELETON
 from core.sim.simulator import (
@@ -41,16 +42,25 @@ class Normalizer(NamedTuple):
 
 
 class TrackTarget(NamedTuple):
-    """The next planned / reference frame the tracker is asked to reach."""
+    """The next planned / reference frame the tracker is asked to reach (frame t + 1), and
+    the planned / reference link states of the present instant (frame t)."""
 
-    links: LinkState  # world-frame link states (13, ...)
-    joints: jax.Array  # (28,) [rad] hinge angles
-    rates: jax.Array  # (28,) [rad/s] hinge rates
+    links: LinkState  # world-frame link states (13, ...) of frame t + 1
+    joints: jax.Array  # (28,) [rad] hinge angles of frame t + 1
+    rates: jax.Array  # (28,) [rad/s] hinge rates of frame t + 1
+    # World-frame link states (13, ...) of frame t. The balance feedback compares the
+    # simulated state with the reference of the same instant (its gains were tuned so);
+    # against frame t + 1 the hand-written controller falls 0.33 s sooner (docs/tracker.md).
+    current: LinkState
 
 
 def reference_target(links: LinkState, q: jax.Array, qd: jax.Array) -> TrackTarget:
-    """A TrackTarget from a reference frame's link states, its q (..., 35) and qd (..., 34)."""
-    return TrackTarget(links, q[..., 7:], qd[..., 6:])
+    """Time-major targets (T, ...) for reference frames' link states (T, 13, ...), q (T, 35)
+    and qd (T, 34): entry i asks for frame i from frame i - 1 (entry 0 from frame 0 itself),
+    so stepping from frame t tracks entry t + 1."""
+    previous = np.maximum(np.arange(links.pos.shape[0]) - 1, 0)  # works on numpy and jax
+    current = jax.tree.map(lambda x: x[previous], links)
+    return TrackTarget(links, q[:, 7:], qd[:, 6:], current)
 
 
 def pd_feedforward_targets(joints: jax.Array, rates: jax.Array) -> jax.Array:
@@ -104,7 +114,8 @@ def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: 
     targets = offset_base(model.config, q, target) + model.apply(params, sim_in, z,
                                                                  method=SkillCVAE.decode)
     if model.config.balance_feedback:
-        targets = targets + balance_feedback(sim, target.links)
+        ref = target.current if model.config.feedback_on_current else target.links
+        targets = targets + balance_feedback(sim, ref)
     return StepInfo(targets, z, kl_to_standard_normal(mean, log_var))
 
 
@@ -122,7 +133,7 @@ def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
     """PD targets (28,) [rad] for a given skill z (e.g. sampled from the prior)."""
     q, qd = humanoid_q(state), humanoid_qd(state)
     sim = sim_link_state(state)
-    here = TrackTarget(sim, q[7:], qd[6:])
+    here = TrackTarget(sim, q[7:], qd[6:], sim)
     sim_in, _ = normalized_inputs(norm, sim, here, q, qd)
     return offset_base(model.config, q, here) + model.apply(params, sim_in, z,
                                                             method=SkillCVAE.decode)

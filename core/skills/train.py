@@ -30,13 +30,13 @@ from tqdm import tqdm
 
 from core.checkpoint import load_json, save_json
 from core.data.library import load_library
-from core.rotations import quat_rotate, rotation_6d
+from core.rotations import heading_angle, quat_conj, quat_rotate, rotation_6d, yaw_quat
 from core.sim.falls import HEAD
 from core.sim.simulator import SimConfig, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState
 from core.skills.references import ReferenceBank, build_bank, normalizer_from_bank, window_starts
-from core.skills.tracker import Normalizer, TrackTarget, sim_link_state, track
+from core.skills.tracker import Normalizer, reference_target, sim_link_state, track
 from core.skills.warm_start import warm_start
 
 
@@ -63,6 +63,10 @@ class TrainConfig:
     vel_weight: float = 0.08  # body linear velocity term (0.08)
     ang_weight: float = 0.02  # body angular velocity term (0.02)
     balance_weight: float = 0.0  # root and head height + root up-axis term (balance_error)
+    # Body positions relative to the pelvis, each in its own heading frame (pose_error): the
+    # pose without where the body is, so that lagging the reference is not undone by leaning
+    # towards it (docs/tracker.md, session 9).
+    pose_weight: float = 0.0
     checkpoint_every: int = 25  # save resumable state this often [iterations]
     warm_start_steps: int = 3000  # supervised PD feed-forward fit before physics (warm_start)
     seed: int = 0
@@ -76,6 +80,7 @@ class Metrics(NamedTuple):
     ang: jax.Array
     kl: jax.Array
     balance: jax.Array
+    pose: jax.Array
     body_error_m: jax.Array
     replay_rate: jax.Array
 
@@ -106,6 +111,17 @@ def balance_error(sim: LinkState, ref: LinkState) -> jax.Array:
     return heights + tilt
 
 
+def pose_error(sim: LinkState, ref: LinkState) -> jax.Array:
+    """Per-step RMS [m] of the link positions relative to the pelvis, the simulated ones in
+    the simulated pelvis's heading frame and the reference ones in the reference's."""
+
+    def local(links: LinkState) -> jax.Array:
+        inverse_heading = quat_conj(yaw_quat(heading_angle(links.rot[0])))
+        return quat_rotate(inverse_heading, links.pos - links.pos[0])
+
+    return _rms(local(sim), local(ref))
+
+
 def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
     """Mean over links of the link-origin distance [m]."""
     return jnp.mean(jnp.linalg.norm(sim.pos - ref.pos, axis=-1))
@@ -133,15 +149,15 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
         length_key, key = jax.random.split(key)
         steps = jax.random.randint(length_key, (), 0, config.lead_in + 1)
         q, qd, ref = bank.window(start, config.lead_in + 1)
+        targets = reference_target(ref, q, qd)
 
         def step(state, inputs):
             t, z_key = inputs
-            target = jax.tree.map(lambda x: x[t + 1], ref)
-            moved, _ = track(sim_config, sys, model, params, norm, state,
-                             TrackTarget(target, q[t + 1, 7:], qd[t + 1, 6:]), z_key)
+            target = jax.tree.map(lambda x: x[t + 1], targets)
+            moved, _ = track(sim_config, sys, model, params, norm, state, target, z_key)
             moved, _ = demo_replay(config, sim_config, sys, moved,
-                                   mean_body_error(sim_link_state(moved), target), q[t + 1],
-                                   qd[t + 1])
+                                   mean_body_error(sim_link_state(moved), target.links),
+                                   q[t + 1], qd[t + 1])
             return jax.tree.map(lambda m, s: jnp.where(t < steps, m, s), moved, state), None
 
         state, _ = jax.lax.scan(step, state, (jnp.arange(config.lead_in),
@@ -169,34 +185,36 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             state, steps = lead_in(params, lead_key, start, state)
             start = start + steps
         q, qd, ref = bank.window(start, config.window + 1)
+        targets = reference_target(ref, q, qd)
 
         def step(carry, t):
             state, key = carry
             key, z_key = jax.random.split(key)
-            target = jax.tree.map(lambda x: x[t + 1], ref)
-            state, info = track(sim_config, sys, model, params, norm, state,
-                                TrackTarget(target, q[t + 1, 7:], qd[t + 1, 6:]), z_key)
+            target = jax.tree.map(lambda x: x[t + 1], targets)
+            state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
+            reached = target.links  # the reference frame this step should arrive at
             sim = sim_link_state(state)
-            terms = tracking_terms(sim, target)
-            error = mean_body_error(sim, target)
-            balance = balance_error(sim, target)
+            terms = tracking_terms(sim, reached)
+            error = mean_body_error(sim, reached)
+            balance = balance_error(sim, reached)
+            pose = pose_error(sim, reached)
             loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
                     + config.vel_weight * terms[2] + config.ang_weight * terms[3]
-                    + config.balance_weight * balance)
+                    + config.balance_weight * balance + config.pose_weight * pose)
             state, reset = demo_replay(config, sim_config, sys, state, error, q[t + 1],
                                        qd[t + 1])
             # Truncated back-propagation through time.
             cut = (t + 1) % config.truncate_every == 0
             state = jax.tree.map(lambda s: jnp.where(cut, jax.lax.stop_gradient(s), s), state)
-            return (state, key), (loss, *terms, info.kl, balance, error, reset)
+            return (state, key), (loss, *terms, info.kl, balance, pose, error, reset)
 
         # Rematerialise each control step in the backward pass: less memory traffic, and
         # measured faster on this CPU than storing every substep's residuals.
-        _, (loss, pos, rot, vel, ang, kl, balance, error, reset) = jax.lax.scan(
+        _, (loss, pos, rot, vel, ang, kl, balance, pose, error, reset) = jax.lax.scan(
             jax.checkpoint(step), (state, key), jnp.arange(config.window))
         total = jnp.mean(loss) + skill.kl_weight * jnp.mean(kl) / skill.latent
         metrics = Metrics(total, pos.mean(), rot.mean(), vel.mean(), ang.mean(), kl.mean(),
-                          balance.mean(), error.mean(), reset.mean())
+                          balance.mean(), pose.mean(), error.mean(), reset.mean())
         return total, metrics
 
     return rollout_loss
@@ -347,6 +365,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--truncate-every", type=int, default=TrainConfig.truncate_every)
     parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
     parser.add_argument("--balance-weight", type=float, default=TrainConfig.balance_weight)
+    parser.add_argument("--pos-weight", type=float, default=TrainConfig.pos_weight,
+                        help="weight of the world-frame body position term")
+    parser.add_argument("--pose-weight", type=float, default=TrainConfig.pose_weight,
+                        help="weight of the pelvis-relative, heading-frame position term")
     parser.add_argument("--replay-threshold", type=float,
                         default=TrainConfig.replay_threshold_m,
                         help="demo replay resets a window past this mean body error [m]")
@@ -359,6 +381,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="[rad] largest PD target offset from the current joint angles")
     parser.add_argument("--balance-feedback", action="store_true",
                         help="add core/skills/balance.py's hip feedback to the PD targets")
+    parser.add_argument("--feedback-on-current", action="store_true",
+                        help="the balance feedback compares with the reference of the present "
+                             "frame t instead of the target frame t + 1")
     parser.add_argument("--residual-on-feedforward", action="store_true",
                         help="decoder offsets on the target's PD feed-forward instead of on "
                              "the current angles (no warm start then: a zero decoder is it)")
@@ -371,9 +396,11 @@ def main(argv: list[str] | None = None) -> None:
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
+                     pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
+                    feedback_on_current=args.feedback_on_current,
                     residual_on_feedforward=args.residual_on_feedforward)
     sim_config = replace(SimConfig(), substeps=args.substeps)
     saved = args.run_dir / "progress.json"

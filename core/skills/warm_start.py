@@ -50,7 +50,7 @@ def make_warm_start_loss(model: SkillCVAE, bank: ReferenceBank, norm: Normalizer
         pos, rot = forward_kinematics(q)
         sim = LinkState(pos, rot, bank.links.vel[t], bank.links.ang[t])
         target = TrackTarget(jax.tree.map(lambda x: x[t + 1], bank.links), bank.q[t + 1, 7:],
-                             bank.qd[t + 1, 6:])
+                             bank.qd[t + 1, 6:], jax.tree.map(lambda x: x[t], bank.links))
         sim_in, target_in = normalized_inputs(norm, sim, target, q, bank.qd[t])
         mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
         z = reparameterize(z_key, mean, log_var)
