@@ -37,7 +37,7 @@ lint: $(INSTALLED)
 bench-character: $(INSTALLED)
 	$(PY) -m bench.character
 
-# The committed recipe (checkpoints/tracker/card.md): 75 iterations, 9-13 min on 2 cores.
+# The committed recipe (checkpoints/tracker/card.md): 75 iterations, 6.5-13 min on 2 cores.
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback --feedback-on-current \
 		--pos-weight 0.2 --pose-weight 1.0 --learning-rate 1e-4 --iterations 75 \
