@@ -1,0 +1,38 @@
+"""The tracker evaluation's clip runs (bench.tracker): what a run reports, and that a start
+with joint noise (`--starts`) is a different, seeded start while the seed alone, without
+boxes or noise, changes nothing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.data.library import MotionLibrary
+from core.skills.checkpoint import load_tracker
+from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator
+
+
+@pytest.fixture(scope="module")
+def evaluator(checkpoints: Path) -> ClipEvaluator:
+    return ClipEvaluator(load_tracker(checkpoints / "tracker"))
+
+
+def test_a_clip_run_reports_errors_and_the_first_fall(evaluator: ClipEvaluator,
+                                                      library: MotionLibrary):
+    run = evaluator.run(library, "walk")
+    assert run["seconds"] == pytest.approx(EVAL_SECONDS)  # the looping walk, extended
+    assert 0.0 < run["mean_error_m"] <= run["max_error_m"]
+    # Issue 3 is open: the committed tracker falls on the walk, within the 10 s.
+    assert run["fell"] and 0.0 < run["first_fall_s"] < EVAL_SECONDS
+    assert evaluator.run(library, "walk", seed=3) == run  # no boxes, no noise: seed-free
+
+
+def test_joint_noise_gives_other_starts_drawn_from_the_seed(evaluator: ClipEvaluator,
+                                                            library: MotionLibrary):
+    plain = evaluator.run(library, "walk")
+    noisy = [evaluator.run(library, "walk", seed=s, joint_noise=0.01) for s in (1, 2)]
+    assert evaluator.run(library, "walk", seed=1, joint_noise=0.01) == noisy[0]
+    errors = [plain["mean_error_m"]] + [n["mean_error_m"] for n in noisy]
+    assert len(set(np.round(errors, 9))) == 3, errors
