@@ -15,7 +15,7 @@ import numpy as np
 
 from core.data.library import MotionLibrary
 from core.skills.observation import LinkState
-from core.skills.tracker import Normalizer, TrackTarget, sim_features
+from core.skills.tracker import Normalizer, reference_target, sim_features
 
 
 class ReferenceBank(NamedTuple):
@@ -60,8 +60,7 @@ def normalizer_from_bank(bank: ReferenceBank) -> Normalizer:
     """Input statistics of reference states observed in their own heading frame (the state
     a well-tracking character is in), with a floor on the std for constant features."""
     sim = jax.tree.map(lambda x: x[:-1], bank.links)
-    target = TrackTarget(jax.tree.map(lambda x: x[1:], bank.links), bank.q[1:, 7:],
-                         bank.qd[1:, 6:], sim)
+    target = jax.tree.map(lambda x: x[1:], reference_target(bank.links, bank.q, bank.qd))
     sim_in, target_in = jax.vmap(sim_features)(sim, target, bank.q[:-1], bank.qd[:-1])
 
     def stats(x: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -33,10 +33,10 @@ from core.skills.observation import LinkState
 from core.skills.references import ReferenceBank, window_starts
 from core.skills.tracker import (
     Normalizer,
-    TrackTarget,
     normalized_inputs,
     offset_base,
     pd_feedforward_targets,
+    reference_target,
 )
 
 
@@ -49,8 +49,8 @@ def make_warm_start_loss(model: SkillCVAE, bank: ReferenceBank, norm: Normalizer
         q = bank.q[t].at[7:].add(angle_noise * jax.random.normal(noise_key, (28,)))
         pos, rot = forward_kinematics(q)
         sim = LinkState(pos, rot, bank.links.vel[t], bank.links.ang[t])
-        target = TrackTarget(jax.tree.map(lambda x: x[t + 1], bank.links), bank.q[t + 1, 7:],
-                             bank.qd[t + 1, 6:], jax.tree.map(lambda x: x[t], bank.links))
+        q_pair, qd_pair, links_pair = bank.window(t, 2)  # frames t and t + 1
+        target = jax.tree.map(lambda x: x[1], reference_target(links_pair, q_pair, qd_pair))
         sim_in, target_in = normalized_inputs(norm, sim, target, q, bank.qd[t])
         mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
         z = reparameterize(z_key, mean, log_var)
