@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from core.data.library import MotionLibrary
+from core.sim.assist import AssistConfig
 from core.skills.checkpoint import load_tracker
 from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator
 
@@ -36,3 +37,14 @@ def test_joint_noise_gives_other_starts_drawn_from_the_seed(evaluator: ClipEvalu
     assert evaluator.run(library, "walk", seed=1, joint_noise=0.01) == noisy[0]
     errors = [plain["mean_error_m"]] + [n["mean_error_m"] for n in noisy]
     assert len(set(np.round(errors, 9))) == 3, errors
+
+
+def test_an_unbounded_root_assist_keeps_the_walk_up(library: MotionLibrary, checkpoints: Path):
+    """bench.tracker_assist's last row: held by the 1 Hz spring on the pelvis, the committed
+    tracker walks 10 s without falling (unassisted it falls, above), though its legs still
+    lag the reference by decimetres (docs/tracker.md, session 10)."""
+    assisted = ClipEvaluator(load_tracker(checkpoints / "tracker"),
+                             assist=AssistConfig(max_force=1e9, max_torque=1e9))
+    run = assisted.run(library, "walk")
+    assert not run["fell"]
+    assert 0.1 < run["mean_error_m"] < 0.4

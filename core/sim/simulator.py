@@ -17,6 +17,15 @@ import jax.numpy as jnp
 
 from core.character.mjcf import mjcf_xml
 from core.character.skeleton import SKELETON
+from core.sim.assist import (
+    NO_ASSIST,
+    AssistConfig,
+    RootState,
+    assist_wrench,
+    assisted_physics_step,
+    body_inertia,
+    pelvis_generalized_force,
+)
 
 PIPELINES = ("generalized", "positional", "spring", "mjx")
 
@@ -67,12 +76,29 @@ def init(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> Any:
     return pipeline_module(config).init(sys, q, qd)
 
 
-def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array) -> Any:
-    """Advance one control period (1 / control_hz s) holding PD targets (28,) [rad]."""
-    step = pipeline_module(config).step
+def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array,
+                 assist: AssistConfig = NO_ASSIST, reference_root: RootState | None = None
+                 ) -> Any:
+    """Advance one control period (1 / control_hz s) holding PD targets (28,) [rad].
 
-    def physics_step(s, _):
-        return step(sys, s, targets), None
+    With an enabled `assist` (generalized pipeline only), a wrench towards the reference
+    pelvis of the same instant, `reference_root`, is also held on the pelvis for the period
+    (core/sim/assist.py)."""
+    if assist.enabled:
+        if config.pipeline != "generalized" or reference_root is None:
+            raise ValueError("the root assist needs the generalized pipeline and a reference_root")
+        sim = RootState(state.x.pos[0], state.x.rot[0], state.xd.vel[0], state.xd.ang[0])
+        mass, inertia = body_inertia(sys, state, SKELETON.num_links)
+        force, torque = assist_wrench(assist, sim, reference_root, mass, inertia)
+        external = pelvis_generalized_force(sys, state.q, state.qd, force, torque)
+
+        def physics_step(s, _):
+            return assisted_physics_step(sys, s, targets, external), None
+    else:
+        step = pipeline_module(config).step
+
+        def physics_step(s, _):
+            return step(sys, s, targets), None
 
     state, _ = jax.lax.scan(physics_step, state, None, length=config.substeps)
     return state

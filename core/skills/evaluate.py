@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from core.data.library import MotionLibrary
+from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import has_fallen
 from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
 from core.sim.simulator import PARKED_PROJECTILE_Q, control_step, init, load_system, standing_state
@@ -34,9 +35,10 @@ LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn
               "walker_turn_right0", "walker_turn_right1")
 
 
-def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None):
+def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None,
+                 assist: AssistConfig = NO_ASSIST):
     """jit-compiled rollout(q0 (35,), qd0 (34,), ref TrackTarget (T+1, ...), key)
-    -> simulated link positions (T, 13, 3)."""
+    -> simulated link positions (T, 13, 3), with the optional root assist."""
     sim_config = replace(tracker.sim_config, projectile=perturbation is not None)
     sys = load_system(sim_config)
 
@@ -57,7 +59,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
                     lambda s: s, state)
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
-                             state, target, None)
+                             state, target, None, assist)
             return (state, key), sim_link_state(state).pos
 
         steps = ref.joints.shape[0] - 1
@@ -82,9 +84,10 @@ def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]
 class ClipEvaluator:
     """Tracks library clips with one compiled rollout (with or without thrown boxes)."""
 
-    def __init__(self, tracker: LoadedTracker, perturbation: PerturbationConfig | None = None):
+    def __init__(self, tracker: LoadedTracker, perturbation: PerturbationConfig | None = None,
+                 assist: AssistConfig = NO_ASSIST):
         self.frames = round(EVAL_SECONDS * 30) + 1
-        self.rollout = make_rollout(tracker, perturbation)
+        self.rollout = make_rollout(tracker, perturbation, assist)
 
     def run(self, library: MotionLibrary, name: str, seed: int = 0, joint_noise: float = 0.0
             ) -> dict[str, float]:

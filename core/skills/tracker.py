@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from core.character.skeleton import SKELETON
+from core.sim.assist import NO_ASSIST, AssistConfig, RootState
 from core.sim.simulator import (
     SimConfig,
     control_step,
@@ -139,9 +140,18 @@ def decode_skill(model: SkillCVAE, params: Any, norm: Normalizer, state: Any,
                                                             method=SkillCVAE.decode)
 
 
+def reference_root(target: TrackTarget) -> RootState:
+    """The reference pelvis of the present instant (frame t), what the root assist holds."""
+    links = target.current
+    return RootState(links.pos[0], links.rot[0], links.vel[0], links.ang[0])
+
+
 def track(sim_config: SimConfig, sys: Any, model: SkillCVAE, params: Any, norm: Normalizer,
-          state: Any, target: TrackTarget, key: jax.Array | None) -> tuple[Any, StepInfo]:
-    """One closed-loop control step towards `target` (the next planned frame)."""
+          state: Any, target: TrackTarget, key: jax.Array | None,
+          assist: AssistConfig = NO_ASSIST) -> tuple[Any, StepInfo]:
+    """One closed-loop control step towards `target` (the next planned frame), with the
+    optional root assist towards the target's pelvis (core/sim/assist.py)."""
     info = policy(model, params, norm, state, target, key)
-    return control_step(sim_config, sys, state, info.pd_targets), info
+    return control_step(sim_config, sys, state, info.pd_targets, assist,
+                        reference_root(target)), info
 
