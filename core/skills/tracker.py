@@ -150,7 +150,8 @@ def track(sim_config: SimConfig, sys: Any, model: SkillCVAE, params: Any, norm: 
           state: Any, target: TrackTarget, key: jax.Array | None,
           assist: AssistConfig = NO_ASSIST) -> tuple[Any, StepInfo]:
     """One closed-loop control step towards `target` (the next planned frame), with the
-    optional root assist towards the target's pelvis (core/sim/assist.py)."""
+    optional root assist towards the reference pelvis of the present instant
+    (`reference_root`, core/sim/assist.py)."""
     info = policy(model, params, norm, state, target, key)
     return control_step(sim_config, sys, state, info.pd_targets, assist,
                         reference_root(target)), info
