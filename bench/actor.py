@@ -21,6 +21,7 @@ from core.actor.actor import Actor, ActorConfig
 from core.actor.offline import generate
 from core.eval.benchmark_tasks import waypoint_targets
 from core.planner.planner import Planner
+from core.sim.assist import AssistConfig
 from core.skills.checkpoint import load_tracker
 
 INSTRUCTION = "a person walks forward"
@@ -32,9 +33,14 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--targets", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=10.0, help="time allowed per target")
+    parser.add_argument("--assist-force", type=float, default=0.0,
+                        help="root assist force cap [N] (default 0: off; core/sim/assist.py)")
+    parser.add_argument("--assist-torque", type=float, default=0.0,
+                        help="root assist torque cap [N m] (default 0)")
     args = parser.parse_args()
     start = time.perf_counter()
-    actor = Actor(Planner.load(), load_tracker(), ActorConfig())
+    assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
+    actor = Actor(Planner.load(), load_tracker(), ActorConfig(assist=assist))
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
     reached, frames, falls, wall = [], [], 0, []
@@ -55,6 +61,7 @@ def main() -> None:
         "falls": int(falls),
         "generate_seconds_per_episode_median": float(np.median(wall)),
         "ddim_steps": actor.config.ddim_steps,
+        "assist": {"max_force": assist.max_force, "max_torque": assist.max_torque},
         "bench_seconds": time.perf_counter() - start,
     }
     print(f"{INSTRUCTION!r}, {args.targets} targets in a 6 m square, {args.seconds:g} s each: "

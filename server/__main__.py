@@ -30,6 +30,11 @@ def parse_settings(argv: list[str] | None) -> Settings:
     parser.add_argument("--viser-port", type=int, help="the 3D scene (default 8080)")
     parser.add_argument("--max-sessions", type=int,
                         help="live characters at once, websocket and Viser tabs (default 4)")
+    parser.add_argument("--assist-force", type=float,
+                        help="root assist: cap on a force holding the pelvis to the plan [N] "
+                             "(default 0: off; not physical, docs/tracker.md)")
+    parser.add_argument("--assist-torque", type=float,
+                        help="root assist: cap on its torque [N m] (default 0)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)

@@ -14,8 +14,9 @@ from typing import Annotated
 import jax
 from fastapi import Depends, Request, WebSocket
 
-from core.actor.actor import Actor
+from core.actor.actor import Actor, ActorConfig
 from core.planner.planner import Planner
+from core.sim.assist import AssistConfig
 from core.skills.checkpoint import load_tracker
 from server.generation import Generator
 from server.schemas import Limits
@@ -39,7 +40,11 @@ def load_actor(settings: Settings, report: Report) -> Actor:
     planner = Planner.load(settings.planner_dir)
     report(f"loading tracker from {settings.tracker_dir}")
     tracker = load_tracker(settings.tracker_dir)
-    return Actor(planner, tracker)
+    assist = AssistConfig(max_force=settings.assist_force, max_torque=settings.assist_torque)
+    if assist.enabled:
+        report(f"root assist on: up to {assist.max_force:g} N and {assist.max_torque:g} N m "
+               "on the pelvis (not physical)")
+    return Actor(planner, tracker, ActorConfig(assist=assist))
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:

@@ -36,6 +36,11 @@ class Settings(BaseSettings):
                                 "waiting; more get 503")
     planner_dir: Path = Field(PLANNER_DIR, description="planner checkpoint directory")
     tracker_dir: Path = Field(TRACKER_DIR, description="tracker checkpoint directory")
+    assist_force: float = Field(0.0, ge=0, description="root assist: cap on a force holding "
+                                "the pelvis to the plan [N] (0: none; not physical, "
+                                "docs/tracker.md)")
+    assist_torque: float = Field(0.0, ge=0, description="root assist: cap on its torque [N m] "
+                                 "(0: none)")
     max_instruction_chars: int = Field(300, ge=1, description="longest instruction [characters]")
     max_waypoints: int = Field(16, ge=1, description="most flags per request or session")
     max_seconds: float = Field(30.0, gt=0, description="longest POST /generate motion [s]")

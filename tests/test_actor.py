@@ -16,6 +16,7 @@ from core.actor.session import Session
 from core.actor.targets import plan_targets, waypoint_request
 from core.planner.planner import Planner
 from core.rotations import yaw_quat
+from core.sim.assist import AssistConfig
 from core.skills.checkpoint import load_tracker
 
 # Short plans and few DDIM steps: these tests check the loop, not the motion quality.
@@ -189,3 +190,14 @@ def test_offline_rollouts_stop_at_the_frame_a_flag_is_reached(actor: Actor):
     assert len(frames) == 1
     assert [e["index"] for e in frames[0].events if e["type"] == "flag_reached"] == [0]
     assert session.flag_index == 1
+
+
+def test_the_root_assist_holds_the_character_up(actor: Actor):
+    """The server's opt-in assist (`--assist-force`, `--assist-torque`): unbounded, a walk
+    plan that the committed tracker falls on (issue 3 open) is followed without a fall."""
+    held = Actor(actor.planner, actor.tracker,
+                 replace(FAST, assist=AssistConfig(max_force=1e9, max_torque=1e9)))
+    falls = {name: sum(e["type"] == "fell" for e in generate(a, "a person walks forward", 4.0,
+                                                             seed=1).events)
+             for name, a in (("plain", actor), ("held", held))}
+    assert falls["plain"] >= 1 and falls["held"] == 0, falls

@@ -14,8 +14,12 @@ import numpy as np
 import pytest
 import websockets
 from fastapi.testclient import TestClient
+from pydantic import ValidationError
 
+from core.sim.assist import AssistConfig
+from server.__main__ import parse_settings
 from server.app import MAX_BODY_BYTES, create_app
+from server.runtime import load_actor
 from server.schemas import Limits
 from server.ws import TRY_AGAIN_LATER
 from tests.live_server import live_server, loopback_settings
@@ -273,3 +277,17 @@ def test_limits_name_the_configured_bounds() -> None:
         limits.instruction("walk on")
     with pytest.raises(ValueError, match=r"waypoints\.0\.1"):
         limits.waypoints([(0.0, 3.5)])
+
+
+def test_the_root_assist_is_off_unless_asked_for(checkpoints) -> None:
+    assert parse_settings([]).assist_force == 0.0
+    settings = parse_settings(["--assist-force", "100", "--assist-torque", "50",
+                               "--max-sessions", "1"])
+    lines: list[str] = []
+    actor = load_actor(settings.model_copy(update={"planner_dir": checkpoints / "planner",
+                                                   "tracker_dir": checkpoints / "tracker"}),
+                       lines.append)
+    assert actor.config.assist == AssistConfig(max_force=100.0, max_torque=50.0)
+    assert any("not physical" in line for line in lines)
+    with pytest.raises(ValidationError, match="assist_force"):
+        parse_settings(["--assist-force", "-1"])

@@ -29,6 +29,7 @@ from core.character.mjcf import STANDING_ROOT_HEIGHT
 from core.character.skeleton import SKELETON
 from core.planner.planner import Planner
 from core.rotations import yaw_quat
+from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.perturbation import PerturbationConfig, launch
 from core.sim.simulator import (
     PARKED_PROJECTILE_Q,
@@ -63,6 +64,9 @@ class ActorConfig:
     push_frames: int = 60  # frames simulated with the box after a push (its flight and fall)
     rollout_frames: int = 60  # most frames per compiled offline rollout
     solver_iterations: int | None = None  # override the tracker's physics solver iterations
+    # The root assist (core/sim/assist.py): a capped wrench holding the pelvis to the plan.
+    # Off by default; on, the character is held up by a force that is not its own.
+    assist: AssistConfig = NO_ASSIST
 
 
 class Actor:
@@ -104,7 +108,8 @@ class Actor:
 
         def step(state: Any, target: TrackTarget) -> tuple[Any, jax.Array, jax.Array,
                                                            jax.Array]:
-            state, _ = track(sim, sys, t.model, t.params, t.norm, state, target, None)
+            state, _ = track(sim, sys, t.model, t.params, t.norm, state, target, None,
+                             self.config.assist)
             pos, rot = link_frames(state)
             return state, humanoid_q(state), pos, rot
 
