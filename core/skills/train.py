@@ -30,11 +30,11 @@ from tqdm import tqdm
 
 from core.checkpoint import load_json, save_json
 from core.data.library import load_library
-from core.rotations import heading_angle, quat_conj, quat_rotate, rotation_6d, yaw_quat
+from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD
 from core.sim.simulator import SimConfig, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
-from core.skills.observation import LinkState
+from core.skills.observation import LinkState, heading_frame
 from core.skills.references import ReferenceBank, build_bank, normalizer_from_bank, window_starts
 from core.skills.tracker import Normalizer, reference_target, sim_link_state, track
 from core.skills.warm_start import warm_start
@@ -116,7 +116,7 @@ def pose_error(sim: LinkState, ref: LinkState) -> jax.Array:
     the simulated pelvis's heading frame and the reference ones in the reference's."""
 
     def local(links: LinkState) -> jax.Array:
-        inverse_heading = quat_conj(yaw_quat(heading_angle(links.rot[0])))
+        _, inverse_heading = heading_frame(links.pos[0], links.rot[0])
         return quat_rotate(inverse_heading, links.pos - links.pos[0])
 
     return _rms(local(sim), local(ref))
