@@ -54,6 +54,30 @@ def test_step_is_pure_and_link_velocities_match_positions():
     assert np.abs(vel).max() > 0.2  # the arm really moves
 
 
+def test_total_torque_limit_lifts_the_speed_cap_of_joint_damping():
+    """The elbow (kp 300, kd 30, limit 60 N m) swung to 3 rad from rest: with only the
+    stiffness clipped, the unclipped damping caps its speed at 60 / 30 = 2 rad/s; with the
+    whole PD torque clipped (DeepMimic) it swings faster. Both start the same, at rest."""
+    elbow = SKELETON.q_slices[SKELETON.index("right_forearm")].start
+    targets = jnp.zeros(SKELETON.act_size).at[elbow - 7].set(3.0)
+    speeds, first_steps = [], []
+    for total in (False, True):
+        config = SimConfig(substeps=4, limit_total_torque=total)
+        sys = load_system(config)
+        state = standing_state(config, sys)
+        single = control_step(replace(config, substeps=1), sys, state, targets)
+        first_steps.append(np.asarray(single.q))
+        step = jax.jit(lambda s, c=config, y=sys: control_step(c, y, s, targets))
+        top = 0.0
+        for _ in range(6):
+            state = step(state)
+            top = max(top, float(state.qd[elbow - 1]))
+        speeds.append(top)
+    np.testing.assert_allclose(first_steps[0], first_steps[1], atol=1e-5)
+    assert 1.5 < speeds[0] <= 2.01
+    assert speeds[1] > 4.0
+
+
 def test_throw_flies_through_the_target():
     config = PerturbationConfig()
     target = jnp.array([1.0, -2.0, 0.9])

@@ -205,8 +205,9 @@ def test_training_logs_every_term_and_resumes(tmp_path):
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
                      pose_weight=0.5)
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
-    train(config, skill, FAST_SIM, tmp_path, progress=False)
-    resumed = train(replace(config, iterations=3), skill, FAST_SIM, tmp_path, progress=False)
+    sim = replace(FAST_SIM, limit_total_torque=True)
+    train(config, skill, sim, tmp_path, progress=False)
+    resumed = train(replace(config, iterations=3), skill, sim, tmp_path, progress=False)
     assert resumed.iteration == 3
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [1, 2, 3]
@@ -218,7 +219,9 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     card = (tmp_path / "export" / "card.md").read_text()
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
     assert "--balance-weight 1 --pose-weight 0.5 " in card
-    assert "--lead-in 2 --action-scale 1.5 --balance-feedback --export" in card
+    assert ("--lead-in 2 --action-scale 1.5 --balance-feedback --substeps 4 "
+            "--limit-total-torque --export") in card
+    assert "torque limit on the whole PD torque" in card
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

@@ -39,6 +39,11 @@ class SimConfig:
     pipeline: str = "generalized"  # Brax pipeline; see docs/physics.md for the comparison
     projectile: bool = False  # include the 2 kg thrown box (perturbation runs)
     solver_iterations: int = 32  # Brax constraint-solver iterations (cost of gradients!)
+    # True: the whole PD torque kp (target - q) - kd qd is clipped to each hinge's limit
+    # (DeepMimic's PD). False (checkpoints before session 11): only the stiffness term is,
+    # and the joint damping is not, which caps every hinge's speed at limit / kd (knee: 3
+    # rad/s, below the walk's 6 rad/s; docs/physics.md).
+    limit_total_torque: bool = False
 
     @property
     def physics_dt(self) -> float:
@@ -61,7 +66,8 @@ def load_system(config: SimConfig = SimConfig()) -> Any:
     if config.pipeline not in PIPELINES:
         raise ValueError(f"unknown pipeline {config.pipeline!r}; choose from {PIPELINES}")
     return mjcf.loads(mjcf_xml(timestep=config.physics_dt, projectile=config.projectile,
-                               solver_iterations=config.solver_iterations))
+                               solver_iterations=config.solver_iterations,
+                               force_limited=not config.limit_total_torque))
 
 
 def pipeline_module(config: SimConfig) -> Any:
@@ -76,6 +82,21 @@ def init(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> Any:
     return pipeline_module(config).init(sys, q, qd)
 
 
+_KP, _KD, _TORQUE_LIMIT = SKELETON.hinge_gains
+
+
+def total_torque_targets(state: Any, targets: jax.Array) -> jax.Array:
+    """PD targets (28,) [rad] that make the unclipped stiffness actuators, together with the
+    implicit joint damping, apply the DeepMimic torque clip(kp (targets - q) - kd qd, +-limit).
+
+    The actuator then gives kp (result - q) = clip(...) + kd qd, and the damping takes
+    kd qd back (implicitly, at the step's end velocity, so to first order in dt)."""
+    q = state.q[7:SKELETON.q_size]
+    qd = state.qd[6:SKELETON.qd_size]
+    torque = jnp.clip(_KP * (targets - q) - _KD * qd, -_TORQUE_LIMIT, _TORQUE_LIMIT)
+    return q + (torque + _KD * qd) / _KP
+
+
 def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array,
                  assist: AssistConfig = NO_ASSIST, reference_root: RootState | None = None
                  ) -> Any:
@@ -83,7 +104,11 @@ def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array,
 
     With an enabled `assist` (generalized pipeline only), a wrench towards the reference
     pelvis of the same instant, `reference_root`, is also held on the pelvis for the period
-    (core/sim/assist.py)."""
+    (core/sim/assist.py). With `config.limit_total_torque` the targets are re-expressed
+    every physics step so that the whole PD torque is clipped (`total_torque_targets`)."""
+    def actuation(s: Any) -> jax.Array:
+        return total_torque_targets(s, targets) if config.limit_total_torque else targets
+
     if assist.enabled:
         if config.pipeline != "generalized" or reference_root is None:
             raise ValueError("the root assist needs the generalized pipeline and a reference_root")
@@ -93,12 +118,12 @@ def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array,
         external = pelvis_generalized_force(sys, state.q, state.qd, force, torque)
 
         def physics_step(s, _):
-            return assisted_physics_step(sys, s, targets, external), None
+            return assisted_physics_step(sys, s, actuation(s), external), None
     else:
         step = pipeline_module(config).step
 
         def physics_step(s, _):
-            return step(sys, s, targets), None
+            return step(sys, s, actuation(s)), None
 
     state, _ = jax.lax.scan(physics_step, state, None, length=config.substeps)
     return state

@@ -88,6 +88,7 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
+SIM_FLAGS = {"substeps": "--substeps", "limit_total_torque": "--limit-total-torque"}
 
 
 def command_flags(progress: dict) -> str:
@@ -102,7 +103,8 @@ def command_flags(progress: dict) -> str:
 
     flags = [flag_text(flag, progress[group][name])
              for group, table, defaults in (("train", TRAIN_FLAGS, TrainConfig()),
-                                            ("skill", SKILL_FLAGS, SkillConfig()))
+                                            ("skill", SKILL_FLAGS, SkillConfig()),
+                                            ("sim", SIM_FLAGS, SimConfig()))
              for name, flag in table.items()
              if name in progress[group] and progress[group][name] != getattr(defaults, name)]
     if progress.get("init_from"):
@@ -151,7 +153,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         "included; loops extended to "
         f"{progress['train']['loop_seconds']:g} s)",
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
-        f"per {progress['sim']['control_hz']:g} Hz control step",
+        f"per {progress['sim']['control_hz']:g} Hz control step, torque limit on "
+        + ("the whole PD torque" if progress["sim"].get("limit_total_torque")
+           else "the stiffness term only"),
         _network_line(progress["skill"]),
         "- Training metrics, mean of the last 50 iterations: "
         + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),

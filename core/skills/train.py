@@ -376,6 +376,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="up to this many steps of the policy's own tracking (no "
                              "gradient) before each window")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
+    parser.add_argument("--limit-total-torque", action="store_true",
+                        help="clip the whole PD torque to the limit (DeepMimic), not only the "
+                             "stiffness term (SimConfig.limit_total_torque)")
     parser.add_argument("--hidden", type=int, nargs="+", default=list(SkillConfig.hidden))
     parser.add_argument("--action-scale", type=float, default=SkillConfig.action_scale,
                         help="[rad] largest PD target offset from the current joint angles")
@@ -402,7 +405,8 @@ def main(argv: list[str] | None = None) -> None:
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
                     residual_on_feedforward=args.residual_on_feedforward)
-    sim_config = replace(SimConfig(), substeps=args.substeps)
+    sim_config = replace(SimConfig(), substeps=args.substeps,
+                         limit_total_torque=args.limit_total_torque)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
