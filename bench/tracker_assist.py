@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bench.figures import pyplot, save
 from core.data.library import load_library
 from core.sim.assist import AssistConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
@@ -41,11 +42,7 @@ def parse_caps(text: str) -> list[AssistConfig]:
 
 def plot(rows: list[dict], path: Path) -> None:
     """Time up per clip and mean body error [m] for each cap, side by side."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     labels = [f"{r['max_force']:g} N\n{r['max_torque']:g} N m" if r["max_force"] < 1e8
               else "unbounded" for r in rows]
     x = np.arange(len(rows))
@@ -63,10 +60,7 @@ def plot(rows: list[dict], path: Path) -> None:
         axis.set_xticks(x, labels, fontsize=7)
         axis.grid(alpha=0.3)
     up.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.figures import pyplot, save
 from core.data.library import load_library
 from core.sim.simulator import SimConfig, load_system
 from core.skills.evaluate import LOCOMOTION, reference
@@ -32,11 +33,7 @@ from core.skills.mpc import MPCConfig, MPCResult, optimise_clip
 
 def plot(results: dict[str, MPCResult], control_hz: float, path: Path) -> None:
     """Body error [m] over time per clip; a cross where a clip fell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axis = plt.subplots(figsize=(8, 4))
     for name, result in results.items():
         t = np.arange(1, len(result.body_error_m) + 1) / control_hz
@@ -47,10 +44,7 @@ def plot(results: dict[str, MPCResult], control_hz: float, path: Path) -> None:
              title="offline MPC through Brax (x: fell)")
     axis.grid(alpha=0.3)
     axis.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def main() -> None:

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bench.tracker_mpc import plot
 from core.data.library import load_library
 from core.sim.simulator import SimConfig, init, load_system
 from core.skills.evaluate import reference
@@ -23,7 +24,7 @@ def walk():
     return q, qd, ref
 
 
-def test_mpc_lowers_the_window_cost_and_tracks_better_than_no_offsets(walk):
+def test_mpc_lowers_the_window_cost_and_tracks_better_than_no_offsets(walk, tmp_path):
     q, qd, ref = walk
     sys = load_system(FAST_SIM)
     result = optimise_clip(CONFIG, FAST_SIM, sys, ref, q[0], qd[0], steps=6, progress=False)
@@ -40,6 +41,9 @@ def test_mpc_lowers_the_window_cost_and_tracks_better_than_no_offsets(walk):
         state, errors = commit(state, t0, jnp.zeros((3, 28)))
         zero_errors.extend(np.asarray(errors))
     assert result.body_error_m.mean() < np.mean(zero_errors)
+    # bench.tracker_mpc's figure of it.
+    plot({"walk": result}, FAST_SIM.control_hz, tmp_path / "mpc" / "errors.png")
+    assert (tmp_path / "mpc" / "errors.png").stat().st_size > 10_000
 
 
 def test_steps_must_fit_the_commit_and_the_reference(walk):
