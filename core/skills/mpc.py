@@ -29,8 +29,9 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from core.character.skeleton import SKELETON
 from core.sim.falls import has_fallen
-from core.sim.simulator import SimConfig, control_step, init
+from core.sim.simulator import SimConfig, control_step, init, link_frames
 from core.skills.balance import balance_feedback
 from core.skills.tracker import TrackTarget, pd_feedforward_targets, sim_link_state
 from core.skills.train import pose_error
@@ -107,31 +108,32 @@ def optimise_clip(config: MPCConfig, sim_config: SimConfig, sys: Any, ref: Track
     cost_and_grad, commit = make_functions(config, sim_config, sys, ref)
     optimiser = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
                             optax.adam(config.learning_rate))
-    state = jax.jit(lambda q, qd: init(sim_config, sys, q, qd))(q0, qd0)  # eager: 40 s
-    guess = jnp.zeros((config.window, q0.shape[0] - 7))
+    # jitted: Brax's init run op by op takes 40 s here.
+    state = jax.jit(lambda q, qd: init(sim_config, sys, q, qd))(q0, qd0)
+    guess = jnp.zeros((config.window, SKELETON.act_size))
     offsets, errors, before, after = [], [], [], []
     fell_at = None
     start = time.perf_counter()
     bar = tqdm(range(0, steps, config.commit), desc="mpc", disable=not progress)
     for t0 in bar:
         opt_state = optimiser.init(guess)
-        best_cost, best = np.inf, guess
+        costs, best = [], guess
         for _ in range(config.iterations):
             cost, grad = cost_and_grad(guess, state, t0)
-            cost = float(cost)
-            if len(before) == len(after):
-                before.append(cost)
-            if cost < best_cost:
-                best_cost, best = cost, guess
+            if not costs or float(cost) < min(costs):
+                best = guess
+            costs.append(float(cost))
             updates, opt_state = optimiser.update(grad, opt_state, guess)
             guess = optax.apply_updates(guess, updates)
+        best_cost = min(costs)
+        before.append(costs[0])
         after.append(best_cost)
         state, window_errors = commit(state, t0, best[:config.commit])
         offsets.append(np.asarray(best[:config.commit]))
         errors.append(np.asarray(window_errors))
         bar.set_postfix(err=f"{float(np.mean(window_errors)):.3f}", cost=f"{best_cost:.3f}")
         t = t0 + config.commit
-        if bool(has_fallen(state.x.pos[:13], ref.links.pos[t])):
+        if bool(has_fallen(link_frames(state)[0], ref.links.pos[t])):
             fell_at = t / sim_config.control_hz
             break
         guess = jnp.concatenate([best[config.commit:], jnp.zeros_like(best[:config.commit])])
