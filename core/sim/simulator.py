@@ -91,8 +91,7 @@ def total_torque_targets(state: Any, targets: jax.Array) -> jax.Array:
 
     The actuator then gives kp (result - q) = clip(...) + kd qd, and the damping takes
     kd qd back (implicitly, at the step's end velocity, so to first order in dt)."""
-    q = state.q[7:SKELETON.q_size]
-    qd = state.qd[6:SKELETON.qd_size]
+    q, qd = humanoid_q(state)[7:], humanoid_qd(state)[6:]
     torque = jnp.clip(_KP * (targets - q) - _KD * qd, -_TORQUE_LIMIT, _TORQUE_LIMIT)
     return q + (torque + _KD * qd) / _KP
 
