@@ -36,6 +36,9 @@ def main() -> None:
     parser.add_argument("--starts", type=int, default=1,
                         help="starts per locomotion clip for the mean first fall (the first "
                              "exact, the others with 0.01 rad of joint noise)")
+    parser.add_argument("--clips", nargs="+", default=None,
+                        help="evaluate only these clips (e.g. a specialist's: core.skills.train "
+                             "--clips); the means then cover only them")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="checkpoint directory (default: the committed one)")
     args = parser.parse_args()
@@ -43,6 +46,11 @@ def main() -> None:
     tracker = load_tracker(args.tracker)
     library = load_library()
     names = library.base_names if args.quick else library.names
+    if args.clips:
+        unknown = set(args.clips) - set(library.names)
+        if unknown:
+            parser.error(f"unknown clips: {sorted(unknown)}")
+        names = tuple(args.clips)
     runs = 2 if args.quick else args.perturbed_runs
 
     def show(name, r):
@@ -67,7 +75,7 @@ def main() -> None:
                   flush=True)
     perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
     perturbed, perturbed_falls = {}, 0
-    for clip in LOCOMOTION:
+    for clip in (c for c in LOCOMOTION if args.clips is None or c in names):
         falls = sum(int(perturbed_eval.run(library, clip, seed=1000 + k)["fell"])
                     for k in range(runs))
         perturbed[clip] = {"runs": runs, "falls": falls}
@@ -76,18 +84,21 @@ def main() -> None:
     loco = [per_clip[n] for n in loco_names]
     result = {
         "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
-        "locomotion_mean_error_m": float(np.mean([r["mean_error_m"] for r in loco])),
+        "locomotion_mean_error_m": (float(np.mean([r["mean_error_m"] for r in loco]))
+                                    if loco else None),
         "locomotion_falls": int(sum(r["fell"] for r in loco)),
-        "locomotion_first_fall_mean_s": float(np.mean(list(first_falls.values()))),
+        "locomotion_first_fall_mean_s": (float(np.mean(list(first_falls.values())))
+                                         if first_falls else None),
         "starts": args.starts,
         "perturbed_locomotion_falls": perturbed_falls,
-        "perturbed_runs": runs * len(LOCOMOTION),
+        "perturbed_runs": runs * len(perturbed),
         "perturbed": perturbed,
         "random_skills": random_skills(tracker),
         **tracking_speed(tracker, library),
         "per_clip": per_clip,
         "iterations": tracker.info.get("iteration"),
         "quick": args.quick,
+        "clips": list(names),
         "bench_seconds": time.perf_counter() - start,
     }
     print({k: v for k, v in result.items() if k != "per_clip"})

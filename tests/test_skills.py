@@ -203,7 +203,7 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
-                     pose_weight=0.5)
+                     pose_weight=0.5, clips=("walk", "run"))
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
     sim = replace(FAST_SIM, limit_total_torque=True)
     train(config, skill, sim, tmp_path, progress=False)
@@ -220,7 +220,8 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
     assert "--balance-weight 1 --pose-weight 0.5 " in card
     assert ("--lead-in 2 --action-scale 1.5 --balance-feedback --substeps 4 "
-            "--limit-total-torque --export") in card
+            "--limit-total-torque --clips walk run --export") in card
+    assert "(clips walk, run; loops extended to 10 s)" in card
     assert "torque limit on the whole PD torque" in card
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card

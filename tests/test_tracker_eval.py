@@ -48,3 +48,13 @@ def test_an_unbounded_root_assist_keeps_the_walk_up(library: MotionLibrary, chec
     run = assisted.run(library, "walk")
     assert not run["fell"]
     assert 0.1 < run["mean_error_m"] < 0.4
+
+
+def test_the_bench_refuses_clips_the_library_does_not_have(monkeypatch, capsys):
+    from bench import tracker as bench_tracker
+
+    monkeypatch.setattr("sys.argv", ["bench.tracker", "--clips", "walk", "moonwalk"])
+    with pytest.raises(SystemExit) as exit_info:
+        bench_tracker.main()
+    assert exit_info.value.code == 2
+    assert "unknown clips: ['moonwalk']" in capsys.readouterr().err

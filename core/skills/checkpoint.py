@@ -107,6 +107,8 @@ def command_flags(progress: dict) -> str:
                                             ("sim", SIM_FLAGS, SimConfig()))
              for name, flag in table.items()
              if name in progress[group] and progress[group][name] != getattr(defaults, name)]
+    if progress["train"].get("clips"):
+        flags.append(" --clips " + " ".join(progress["train"]["clips"]))
     if progress.get("init_from"):
         flags.append(f" --init-from {progress['init_from']}")
     return "".join(flags)
@@ -149,9 +151,10 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
         "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
         _start_line(progress),
-        f"- Data: motion library hash {progress['library_hash']} (all 40 clips, mirrored "
-        "included; loops extended to "
-        f"{progress['train']['loop_seconds']:g} s)",
+        f"- Data: motion library hash {progress['library_hash']} ("
+        + (f"clips {', '.join(progress['train']['clips'])}" if progress["train"].get("clips")
+           else "all 40 clips, mirrored included")
+        + f"; loops extended to {progress['train']['loop_seconds']:g} s)",
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
         f"per {progress['sim']['control_hz']:g} Hz control step, torque limit on "
         + ("the whole PD torque" if progress["sim"].get("limit_total_torque")

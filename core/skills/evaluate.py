@@ -8,6 +8,7 @@ encoder's posterior mean (no sampling) at evaluation.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from core.data.library import MotionLibrary
+from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import has_fallen
 from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
@@ -69,11 +71,15 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
     return rollout
 
 
-def reference(library: MotionLibrary, name: str, frames: int) -> tuple[Any, int]:
-    """(q, qd, TrackTarget) of `frames` frames for clip `name`, and its own frame count."""
+def reference(library: MotionLibrary, name: str, frames: int,
+              transform: Callable[[Motion], Motion] | None = None) -> tuple[Any, int]:
+    """(q, qd, TrackTarget) of `frames` frames for clip `name`, and its own frame count;
+    `transform` (e.g. `core.data.foot_contact.pin_feet`) edits the motion first."""
     motion = library.motion(name, EVAL_SECONDS if library.is_loop(name) else None)
     own = motion.num_frames
     padded = library.motion(name, (frames - 1) / motion.fps)  # one-shots hold the last frame
+    if transform is not None:
+        padded = transform(padded)
     f32 = lambda x: jnp.asarray(x[:frames], jnp.float32)  # noqa: E731
     links = LinkState(f32(padded.link_pos), f32(padded.link_rot), f32(padded.link_vel),
                       f32(padded.link_ang_vel))
@@ -89,13 +95,13 @@ class ClipEvaluator:
         self.frames = round(EVAL_SECONDS * 30) + 1
         self.rollout = make_rollout(tracker, perturbation, assist)
 
-    def run(self, library: MotionLibrary, name: str, seed: int = 0, joint_noise: float = 0.0
-            ) -> dict[str, float]:
+    def run(self, library: MotionLibrary, name: str, seed: int = 0, joint_noise: float = 0.0,
+            transform: Callable[[Motion], Motion] | None = None) -> dict[str, float]:
         """Mean and max body-position error [m] over the clip, whether it fell and when
         (first_fall_s [s] from the start, None when it did not). `joint_noise` [rad]: the
         standard deviation of noise on the first frame's hinge angles, drawn from `seed`
-        (which also seeds the boxes' throws)."""
-        (q, qd, ref), own = reference(library, name, self.frames)
+        (which also seeds the boxes' throws). `transform`: see `reference`."""
+        (q, qd, ref), own = reference(library, name, self.frames, transform)
         key = jax.random.PRNGKey(seed)
         noise = jax.random.normal(jax.random.fold_in(key, 1), (q.shape[1] - 7,))
         q0 = q[0].at[7:].add(joint_noise * noise)

@@ -58,6 +58,9 @@ class TrainConfig:
     init_angle_noise: float = 0.02  # [rad] std of the initial joint-angle noise
     init_rate_noise: float = 0.1  # [rad/s] std of the initial joint-rate noise
     loop_seconds: float = 10.0  # looping clips are extended to this for sampling
+    # Library clips the windows are drawn from; empty = every clip, mirrored included. One
+    # clip makes a specialist, DiffMimic's setting (one policy per motion).
+    clips: tuple[str, ...] = ()
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -267,7 +270,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     """Run (or resume) training in `run_dir`; returns the final state. A new run starts from
     the exported checkpoint `init_from` when given (fresh optimizer moments)."""
     library = load_library()
-    bank = build_bank(library, config.loop_seconds)
+    bank = build_bank(library, config.loop_seconds, config.clips or None)
     norm = normalizer_from_bank(bank)
     starts = jnp.asarray(window_starts(bank, config.lead_in + config.window + 1))
     sys = load_system(sim_config)
@@ -375,6 +378,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lead-in", type=int, default=TrainConfig.lead_in,
                         help="up to this many steps of the policy's own tracking (no "
                              "gradient) before each window")
+    parser.add_argument("--clips", nargs="+", default=[],
+                        help="train on these library clips only (default: all of them)")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--limit-total-torque", action="store_true",
                         help="clip the whole PD torque to the limit (DeepMimic), not only the "
@@ -400,7 +405,8 @@ def main(argv: list[str] | None = None) -> None:
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
-                     replay_threshold_m=args.replay_threshold, lead_in=args.lead_in)
+                     replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
+                     clips=tuple(args.clips))
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
@@ -412,6 +418,7 @@ def main(argv: list[str] | None = None) -> None:
         data = load_json(saved)
         # Runs saved before the balance term and the lead-in existed trained without them.
         saved_train = {"balance_weight": 0.0, "lead_in": 0, **data["train"]}
+        saved_train["clips"] = tuple(saved_train.get("clips", ()))
         config = replace(TrainConfig(**saved_train), iterations=args.iterations)
         skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
         sim_config = SimConfig(**data["sim"])
