@@ -226,3 +226,14 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]
+    assert "![training curve](../curve.png)" in card
+    # Exported elsewhere without a curve path: the curve goes beside it, docs/ is untouched.
+    export_checkpoint(tmp_path, tmp_path / "experiment")
+    assert (tmp_path / "experiment" / "training.png").stat().st_size > 0
+    assert "![training curve](training.png)" in (tmp_path / "experiment" / "card.md").read_text()
+    # Continued on the walk alone, the network keeps the statistics it was trained with.
+    continued = train(replace(config, iterations=4, clips=("walk",)), skill, sim,
+                      tmp_path / "continued", progress=False, init_from=tmp_path / "export")
+    assert continued.iteration == 4
+    assert (load_json(tmp_path / "continued" / "normalizer.json")
+            == load_json(tmp_path / "normalizer.json"))

@@ -8,6 +8,7 @@ normaliser and simulation settings from the files alone.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -115,8 +116,13 @@ def command_flags(progress: dict) -> str:
 
 
 def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
-                      curve_png: Path = CURVE_PNG) -> None:
-    """Write params.safetensors, config.json and card.md for the run's latest state."""
+                      curve_png: Path | None = None) -> None:
+    """Write params.safetensors, config.json and card.md for the run's latest state, and the
+    training curve: into docs/ for the committed checkpoint, beside any other export (so that
+    exporting an experiment leaves the committed curve alone)."""
+    if curve_png is None:
+        committed = out_dir.resolve() == DEFAULT_DIR.resolve()
+        curve_png = CURVE_PNG if committed else out_dir / "training.png"
     from flax import serialization
 
     progress = load_json(run_dir / "progress.json")
@@ -164,7 +170,7 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         + ", ".join(f"{k} {v:.4f}" for k, v in final.items()),
         "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`).",
         "",
-        "![training curve](../../docs/images/tracker_training.png)",
+        f"![training curve]({os.path.relpath(curve_png.resolve(), out_dir.resolve())})",
     ]
     (out_dir / "card.md").write_text("\n".join(card) + "\n")
 

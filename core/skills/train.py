@@ -271,7 +271,14 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     the exported checkpoint `init_from` when given (fresh optimizer moments)."""
     library = load_library()
     bank = build_bank(library, config.loop_seconds, config.clips or None)
-    norm = normalizer_from_bank(bank)
+    loaded = None
+    if init_from is not None:
+        from core.skills.checkpoint import load_tracker
+
+        loaded = load_tracker(init_from)
+    # A continued network keeps the input statistics it was trained with, whatever clips
+    # this run draws from.
+    norm = normalizer_from_bank(bank) if loaded is None else loaded.norm
     starts = jnp.asarray(window_starts(bank, config.lead_in + config.window + 1))
     sys = load_system(sim_config)
     model = SkillCVAE(skill)
@@ -306,10 +313,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
 
     params = init_params(skill, config.seed)
     first_iteration, earlier_wall = 0, 0.0
-    if init_from is not None:
-        from core.skills.checkpoint import load_tracker
-
-        loaded = load_tracker(init_from)
+    if loaded is not None:
         params, first_iteration = loaded.params, int(loaded.info["iteration"])
         earlier_wall = float(loaded.info["wall_seconds"])
     state = TrainState(params, optimizer.init(params), first_iteration,
