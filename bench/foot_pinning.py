@@ -18,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from core.data.foot_contact import FEET, leg_of, pin_feet, stance_phases
+from bench.tracker import START_NOISE
+from core.data.foot_contact import FEET, horizontal_speed, leg_of, pin_feet, stance_phases
 from core.data.library import load_library
-from core.data.motion import Motion, linear_velocity
+from core.data.motion import Motion
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
-from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator
-
-START_NOISE = 0.01  # [rad], as bench.tracker's extra starts
+from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator, time_up
 
 
 def planted_sliding(captured: Motion, pinned: Motion) -> dict[str, dict[str, float]]:
@@ -34,14 +33,12 @@ def planted_sliding(captured: Motion, pinned: Motion) -> dict[str, dict[str, flo
     for name in FEET:
         foot, leg = leg_of(name)
 
-        def speed(m: Motion, f: int = foot) -> np.ndarray:
-            return np.linalg.norm(linear_velocity(m.link_pos[:, f, :2], 1.0 / m.fps), axis=-1)
-
-        captured_speed = speed(captured)
+        captured_speed = horizontal_speed(captured.link_pos[:, foot], captured.fps)
+        pinned_speed = horizontal_speed(pinned.link_pos[:, foot], pinned.fps)
         frames = np.concatenate([np.arange(s, e) for s, e in
                                  stance_phases(captured.link_pos[:, foot, 2], captured_speed)])
         out[name] = {"captured_m_s": float(np.median(captured_speed[frames])),
-                     "pinned_m_s": float(np.median(speed(pinned)[frames])),
+                     "pinned_m_s": float(np.median(pinned_speed[frames])),
                      "largest_hinge_change_rad": float(np.abs(pinned.q[:, leg]
                                                               - captured.q[:, leg]).max())}
     return out
@@ -70,7 +67,7 @@ def main() -> None:
             runs = [evaluator.run(library, args.clip, seed=k,
                                   joint_noise=0.0 if k == 0 else START_NOISE,
                                   transform=transform) for k in range(args.starts)]
-            falls = [r["first_fall_s"] if r["fell"] else r["seconds"] for r in runs]
+            falls = [time_up(r) for r in runs]
             rows[label] = {"first_falls_s": falls, "mean_first_fall_s": float(np.mean(falls)),
                            "stayed_up": int(sum(not r["fell"] for r in runs))}
             print(f"{directory} {label:8s} first falls {np.round(falls, 2).tolist()} s, mean "

@@ -21,7 +21,13 @@ import numpy as np
 from core.data.library import load_library
 from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
-from core.skills.evaluate import LOCOMOTION, ClipEvaluator, random_skills, tracking_speed
+from core.skills.evaluate import (
+    LOCOMOTION,
+    ClipEvaluator,
+    random_skills,
+    time_up,
+    tracking_speed,
+)
 
 START_NOISE = 0.01  # [rad] joint noise of the extra starts (--starts)
 
@@ -68,8 +74,7 @@ def main() -> None:
     for name in loco_names:
         noisy = [plain.run(library, name, seed=k, joint_noise=START_NOISE)
                  for k in range(1, args.starts)]
-        first_falls[name] = [r["first_fall_s"] if r["fell"] else r["seconds"]
-                             for r in (per_clip[name], *noisy)]
+        first_falls[name] = [time_up(r) for r in (per_clip[name], *noisy)]
         if args.starts > 1:
             print(f"{name:28s} first falls {np.round(first_falls[name], 2).tolist()} s",
                   flush=True)

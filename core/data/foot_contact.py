@@ -13,6 +13,7 @@ orientation. The pelvis, the upper body and the ankle heights are left as captur
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -59,11 +60,16 @@ def stance_phases(height: np.ndarray, speed: np.ndarray, config: PinConfig = Pin
             if e - s >= config.min_stance_frames]
 
 
+def horizontal_speed(path: np.ndarray, fps: float) -> np.ndarray:
+    """(T,) [m/s] horizontal speed of a point's path (T, 3) [m] sampled at `fps`."""
+    return np.linalg.norm(linear_velocity(path[:, :2], 1.0 / fps), axis=-1)
+
+
 def pinned_ankle_path(ankle: np.ndarray, fps: float, config: PinConfig = PinConfig()
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Ankle positions (T, 3) [m] with each stance's horizontal position held where the foot
     settles, and the pin's weight (T,) in 0..1 (1 inside a stance, smoothstep ramps)."""
-    speed = np.linalg.norm(linear_velocity(ankle[:, :2], 1.0 / fps), axis=-1)
+    speed = horizontal_speed(ankle, fps)
     weight = np.zeros(len(ankle))
     pinned_xy = ankle[:, :2].copy()
     blend, ramp = config.blend_frames, config.blend_frames + 1
@@ -80,10 +86,14 @@ def pinned_ankle_path(ankle: np.ndarray, fps: float, config: PinConfig = PinConf
     return goal, weight
 
 
-def _solve_leg(q: jax.Array, foot: int, leg: slice, ankle_goal: jax.Array,
+@partial(jax.jit, static_argnums=(1, 2, 3, 6))
+@partial(jax.vmap, in_axes=(0, None, None, None, 0, 0, None))
+def _solve_leg(q: jax.Array, foot: int, first: int, last: int, ankle_goal: jax.Array,
                foot_rot: jax.Array, config: PinConfig) -> jax.Array:
-    """The leg's hinges (7,) [rad] for one frame q (35,): ankle at ankle_goal (3,) [m], foot
-    rotation as foot_rot (3, 3), hinges near the captured ones."""
+    """The leg's hinges (T, 7) [rad] for frames q (T, 35): ankle at ankle_goal (T, 3) [m], foot
+    rotation as foot_rot (T, 3, 3), hinges near the captured ones. The leg is q[first:last]
+    (ints: a slice cannot be a static argument); compiled once per foot and clip length."""
+    leg = slice(first, last)
 
     def residual(hinges: jax.Array) -> jax.Array:
         pos, rot = forward_kinematics(q.at[leg].set(hinges))
@@ -109,9 +119,7 @@ def pin_feet(motion: Motion, config: PinConfig = PinConfig()) -> Motion:
     for name in FEET:
         foot, leg = leg_of(name)
         goal, _ = pinned_ankle_path(pos[:, foot], motion.fps, config)
-        solve = jax.jit(jax.vmap(
-            lambda qt, g, r, f=foot, s=leg: _solve_leg(qt, f, s, g, r, config)))
-        hinges = solve(q, jnp.asarray(goal, jnp.float32),
-                       jnp.asarray(quat_to_matrix(rot[:, foot]), jnp.float32))
+        hinges = _solve_leg(q, foot, leg.start, leg.stop, jnp.asarray(goal, jnp.float32),
+                            jnp.asarray(quat_to_matrix(rot[:, foot]), jnp.float32), config)
         q = q.at[:, leg].set(hinges)
     return replace(motion, q=np.asarray(q, np.float64))

@@ -124,6 +124,11 @@ def tracking_summary(pos: np.ndarray, ref_pos: np.ndarray, control_hz: float = 3
             "first_fall_s": float((np.argmax(fallen) + 1) / control_hz) if fell else None}
 
 
+def time_up(run: dict[str, float]) -> float:
+    """[s] how long a `ClipEvaluator.run` stayed up: its first fall, or its whole length."""
+    return run["first_fall_s"] if run["fell"] else run["seconds"]
+
+
 def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
                   seed: int = 0) -> dict[str, float]:
     """Roll out skills z ~ N(0, I) (a new z every control step) from standing."""
