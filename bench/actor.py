@@ -4,8 +4,8 @@ The paper's waypoint task on the whole system (planner + tracker + simulation, a
 `POST /generate` runs it): targets uniform in a 6 m x 6 m square around the start, the
 instruction "a person walks forward", and success when the simulated pelvis comes within
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
-and how long the motion took to generate. Prints a table; with --json the last line is one
-JSON object.
+and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint.
+Prints a table; with --json the last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -22,7 +23,7 @@ from core.actor.offline import generate
 from core.eval.benchmark_tasks import waypoint_targets
 from core.planner.planner import Planner
 from core.sim.assist import AssistConfig
-from core.skills.checkpoint import load_tracker
+from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 
 INSTRUCTION = "a person walks forward"
 SEED = 0
@@ -37,10 +38,12 @@ def main() -> None:
                         help="root assist force cap [N] (default 0: off; core/sim/assist.py)")
     parser.add_argument("--assist-torque", type=float, default=0.0,
                         help="root assist torque cap [N m] (default 0)")
+    parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
+                        help="tracker checkpoint directory (default: the committed one)")
     args = parser.parse_args()
     start = time.perf_counter()
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
-    actor = Actor(Planner.load(), load_tracker(), ActorConfig(assist=assist))
+    actor = Actor(Planner.load(), load_tracker(args.tracker), ActorConfig(assist=assist))
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
     reached, frames, falls, wall = [], [], 0, []
@@ -62,6 +65,7 @@ def main() -> None:
         "generate_seconds_per_episode_median": float(np.median(wall)),
         "ddim_steps": actor.config.ddim_steps,
         "assist": {"max_force": assist.max_force, "max_torque": assist.max_torque},
+        "tracker": str(args.tracker),
         "bench_seconds": time.perf_counter() - start,
     }
     print(f"{INSTRUCTION!r}, {args.targets} targets in a 6 m square, {args.seconds:g} s each: "

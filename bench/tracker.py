@@ -5,8 +5,9 @@ paper's perturbation (a 2 kg box every second) on the locomotion clips; 5 s of r
 from standing; tracking cost. Fall times of single rollouts are chaotic in the start state
 (docs/tracker.md, session 7): `--starts N` also tracks each locomotion clip from N - 1
 first frames with 0.01 rad of joint noise and reports the mean first fall over all starts
-(a run that stays up counts its length). Prints a table; with --json the last line is one
-JSON object. Results are recorded in docs/tracker.md.
+(a run that stays up counts its length). `--pin-feet` tracks every clip with its stance feet
+pinned (`core.data.foot_contact.pin_feet`) instead of as captured. Prints a table; with
+--json the last line is one JSON object. Results are recorded in docs/tracker.md.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
@@ -45,6 +47,9 @@ def main() -> None:
     parser.add_argument("--clips", nargs="+", default=None,
                         help="evaluate only these clips (e.g. a specialist's: core.skills.train "
                              "--clips); the means then cover only them")
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="track the clips with their stance feet pinned (as trained with "
+                             "core.skills.train --pin-feet)")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="checkpoint directory (default: the committed one)")
     args = parser.parse_args()
@@ -58,6 +63,7 @@ def main() -> None:
             parser.error(f"unknown clips: {sorted(unknown)}")
         names = tuple(args.clips)
     runs = 2 if args.quick else args.perturbed_runs
+    transform = pin_feet if args.pin_feet else None
 
     def show(name, r):
         fall = f"fell at {r['first_fall_s']:.2f} s" if r["fell"] else "no fall"
@@ -67,12 +73,12 @@ def main() -> None:
     plain = ClipEvaluator(tracker)
     per_clip = {}
     for name in names:
-        per_clip[name] = plain.run(library, name)
+        per_clip[name] = plain.run(library, name, transform=transform)
         show(name, per_clip[name])
     loco_names = [n for n in names if n.removesuffix("_mirror") in LOCOMOTION]
     first_falls = {}  # [s] per locomotion clip, one per start
     for name in loco_names:
-        noisy = [plain.run(library, name, seed=k, joint_noise=START_NOISE)
+        noisy = [plain.run(library, name, seed=k, joint_noise=START_NOISE, transform=transform)
                  for k in range(1, args.starts)]
         first_falls[name] = [time_up(r) for r in (per_clip[name], *noisy)]
         if args.starts > 1:
@@ -81,7 +87,8 @@ def main() -> None:
     perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
     perturbed, perturbed_falls = {}, 0
     for clip in (c for c in LOCOMOTION if args.clips is None or c in names):
-        falls = sum(int(perturbed_eval.run(library, clip, seed=1000 + k)["fell"])
+        falls = sum(int(perturbed_eval.run(library, clip, seed=1000 + k,
+                                           transform=transform)["fell"])
                     for k in range(runs))
         perturbed[clip] = {"runs": runs, "falls": falls}
         perturbed_falls += falls
@@ -104,6 +111,7 @@ def main() -> None:
         "iterations": tracker.info.get("iteration"),
         "quick": args.quick,
         "clips": list(names),
+        "pinned_feet": args.pin_feet,
         "bench_seconds": time.perf_counter() - start,
     }
     print({k: v for k, v in result.items() if k != "per_clip"})

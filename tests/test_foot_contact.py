@@ -10,6 +10,7 @@ from core.data.foot_contact import FEET, leg_of, pin_feet, pinned_ankle_path, st
 from core.data.library import MotionLibrary
 from core.data.motion import linear_velocity
 from core.rotations import quat_to_matrix
+from core.skills.references import build_bank
 
 
 def test_stance_is_low_slow_and_long_enough():
@@ -69,3 +70,11 @@ def test_pinning_moves_only_the_legs_and_keeps_the_feet_turned_as_captured(walk)
                 - quat_to_matrix(captured.link_rot[:, foot]))
         assert np.abs(turn).max() < 0.05, name
         assert np.abs(pinned.link_pos[:, foot, 2] - captured.link_pos[:, foot, 2]).max() < 0.02
+
+
+def test_a_training_bank_can_be_built_from_pinned_clips(library: MotionLibrary, walk):
+    # core.skills.train --pin-feet trains on exactly these frames.
+    _, pinned = walk
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",), transform=pin_feet)
+    np.testing.assert_allclose(np.asarray(bank.q), pinned.q, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(bank.links.pos), pinned.link_pos, atol=1e-5)

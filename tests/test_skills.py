@@ -203,7 +203,7 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
 def test_training_logs_every_term_and_resumes(tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
-                     pose_weight=0.5, clips=("walk", "run"))
+                     pose_weight=0.5, clips=("walk", "run"), loop_seconds=3.0)
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
     sim = replace(FAST_SIM, limit_total_torque=True)
     train(config, skill, sim, tmp_path, progress=False)
@@ -221,7 +221,7 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     assert "--balance-weight 1 --pose-weight 0.5 " in card
     assert ("--lead-in 2 --action-scale 1.5 --balance-feedback --substeps 4 "
             "--limit-total-torque --clips walk run --export") in card
-    assert "(clips walk, run; loops extended to 10 s)" in card
+    assert "(clips walk, run; loops extended to 3 s)" in card
     assert "torque limit on the whole PD torque" in card
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card
@@ -231,9 +231,17 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     export_checkpoint(tmp_path, tmp_path / "experiment")
     assert (tmp_path / "experiment" / "training.png").stat().st_size > 0
     assert "![training curve](training.png)" in (tmp_path / "experiment" / "card.md").read_text()
-    # Continued on the walk alone, the network keeps the statistics it was trained with.
-    continued = train(replace(config, iterations=4, clips=("walk",)), skill, sim,
+    # Continued on the walk alone (feet pinned), the network keeps the statistics it was
+    # trained with, and the card names the run it started from and the pinning.
+    continued = train(replace(config, iterations=4, clips=("walk",), pin_feet=True), skill, sim,
                       tmp_path / "continued", progress=False, init_from=tmp_path / "export")
     assert continued.iteration == 4
+    export_checkpoint(tmp_path / "continued", tmp_path / "continued_export")
+    card = (tmp_path / "continued_export" / "card.md").read_text()
+    assert (f"Started from the checkpoint {tmp_path / 'export'}, itself made by "
+            "`.venv/bin/python -m core.skills.train --iterations 3 --batch 1") in card
+    assert "--lead-in 2 --pin-feet --action-scale 1.5" in card
+    assert ("(clips walk; loops extended to 3 s; stance feet pinned by "
+            "core/data/foot_contact.py)") in card
     assert (load_json(tmp_path / "continued" / "normalizer.json")
             == load_json(tmp_path / "normalizer.json"))

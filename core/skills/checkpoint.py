@@ -85,7 +85,8 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
                "pos_weight": "--pos-weight", "pose_weight": "--pose-weight",
-               "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in"}
+               "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in",
+               "pin_feet": "--pin-feet"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
@@ -160,7 +161,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"- Data: motion library hash {progress['library_hash']} ("
         + (f"clips {', '.join(progress['train']['clips'])}" if progress["train"].get("clips")
            else "all 40 clips, mirrored included")
-        + f"; loops extended to {progress['train']['loop_seconds']:g} s)",
+        + f"; loops extended to {progress['train']['loop_seconds']:g} s"
+        + ("; stance feet pinned by core/data/foot_contact.py" if progress["train"].get("pin_feet")
+           else "") + ")",
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
         f"per {progress['sim']['control_hz']:g} Hz control step, torque limit on "
         + ("the whole PD torque" if progress["sim"].get("limit_total_torque")
@@ -178,7 +181,14 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
 def _start_line(progress: dict) -> str:
     """The card's line on what the physics training started from."""
     if progress.get("init_from"):
-        return f"- Started from the checkpoint {progress['init_from']} (its card: the warm start)"
+        # The command that made the starting checkpoint, so that the card names every stage.
+        base = Path(progress["init_from"]) / "config.json"
+        made = ""
+        if base.exists():
+            info = load_json(base)
+            made = (f", itself made by `.venv/bin/python -m core.skills.train --iterations "
+                    f"{info['iteration']}{command_flags(info)} --export {progress['init_from']}`")
+        return f"- Started from the checkpoint {progress['init_from']}{made}"
     if progress["skill"].get("residual_on_feedforward"):
         return ("- No warm start: with offsets on the PD feed-forward, the fresh network is "
                 "the hand-written controller")

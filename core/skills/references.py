@@ -7,6 +7,7 @@ index never crosses into the next clip.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from core.data.library import MotionLibrary
+from core.data.motion import Motion
 from core.skills.observation import LinkState
 from core.skills.tracker import Normalizer, reference_target, sim_features
 
@@ -34,12 +36,16 @@ class ReferenceBank(NamedTuple):
 
 
 def build_bank(library: MotionLibrary, loop_seconds: float = 10.0,
-               names: tuple[str, ...] | None = None) -> ReferenceBank:
-    """All clips (or `names`) end to end, float32."""
+               names: tuple[str, ...] | None = None,
+               transform: Callable[[Motion], Motion] | None = None) -> ReferenceBank:
+    """All clips (or `names`) end to end, float32; `transform` (e.g.
+    `core.data.foot_contact.pin_feet`) edits each clip first, after looping."""
     names = names or library.names
     parts = []
     for i, name in enumerate(names):
         m = library.motion(name, loop_seconds if library.is_loop(name) else None)
+        if transform is not None:
+            m = transform(m)
         parts.append((m.q, m.qd, m.link_pos, m.link_rot, m.link_vel, m.link_ang_vel,
                       np.full(m.num_frames, i)))
     q, qd, pos, rot, vel, ang, clip = (np.concatenate(x) for x in zip(*parts, strict=True))

@@ -29,6 +29,7 @@ from flax import serialization
 from tqdm import tqdm
 
 from core.checkpoint import load_json, save_json
+from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD
@@ -61,6 +62,9 @@ class TrainConfig:
     # Library clips the windows are drawn from; empty = every clip, mirrored included. One
     # clip makes a specialist, DiffMimic's setting (one policy per motion).
     clips: tuple[str, ...] = ()
+    # Hold each stance foot's ankle where it settles (core.data.foot_contact.pin_feet): the
+    # captured stance feet slide, which a simulated foot cannot follow (docs/tracker.md).
+    pin_feet: bool = False
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -270,7 +274,8 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     """Run (or resume) training in `run_dir`; returns the final state. A new run starts from
     the exported checkpoint `init_from` when given (fresh optimizer moments)."""
     library = load_library()
-    bank = build_bank(library, config.loop_seconds, config.clips or None)
+    bank = build_bank(library, config.loop_seconds, config.clips or None,
+                      pin_feet if config.pin_feet else None)
     loaded = None
     if init_from is not None:
         from core.skills.checkpoint import load_tracker
@@ -384,6 +389,9 @@ def main(argv: list[str] | None = None) -> None:
                              "gradient) before each window")
     parser.add_argument("--clips", nargs="+", default=[],
                         help="train on these library clips only (default: all of them)")
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="train on the clips with their stance feet pinned "
+                             "(core.data.foot_contact)")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--limit-total-torque", action="store_true",
                         help="clip the whole PD torque to the limit (DeepMimic), not only the "
@@ -410,7 +418,7 @@ def main(argv: list[str] | None = None) -> None:
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
-                     clips=tuple(args.clips))
+                     clips=tuple(args.clips), pin_feet=args.pin_feet)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
