@@ -158,12 +158,7 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         f"- Iterations: {progress['iteration']}; optimiser time {wall / 3600:.2f} h on the "
         "2-core development CPU (sum of per-iteration wall times, plus the warm start)",
         _start_line(progress),
-        f"- Data: motion library hash {progress['library_hash']} ("
-        + (f"clips {', '.join(progress['train']['clips'])}" if progress["train"].get("clips")
-           else "all 40 clips, mirrored included")
-        + f"; loops extended to {progress['train']['loop_seconds']:g} s"
-        + ("; stance feet pinned by core/data/foot_contact.py" if progress["train"].get("pin_feet")
-           else "") + ")",
+        _data_line(progress),
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
         f"per {progress['sim']['control_hz']:g} Hz control step, torque limit on "
         + ("the whole PD torque" if progress["sim"].get("limit_total_torque")
@@ -195,6 +190,17 @@ def _start_line(progress: dict) -> str:
     return (f"- Warm start (core/skills/warm_start.py): "
             f"{progress['train'].get('warm_start_steps', 0)} supervised steps, final RMS "
             f"offset error {progress.get('warm_start_error_rad')} rad")
+
+
+def _data_line(progress: dict) -> str:
+    """The card's line on the motion the windows were drawn from."""
+    train = progress["train"]
+    parts = [f"clips {', '.join(train['clips'])}" if train.get("clips")
+             else "all 40 clips, mirrored included",
+             f"loops extended to {train['loop_seconds']:g} s"]
+    if train.get("pin_feet"):
+        parts.append("stance feet pinned by core/data/foot_contact.py")
+    return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 
 
 def _network_line(skill: dict) -> str:

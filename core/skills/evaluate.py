@@ -94,6 +94,9 @@ class ClipEvaluator:
                  assist: AssistConfig = NO_ASSIST):
         self.frames = round(EVAL_SECONDS * 30) + 1
         self.rollout = make_rollout(tracker, perturbation, assist)
+        # Each clip's reference is built once, whatever the starts and seeds: a pinned one
+        # (leg IK over every frame) takes 0.6 s, a third of the 10 s rollout it feeds.
+        self._references: dict[tuple[int, str, Any], tuple[Any, int]] = {}
 
     def run(self, library: MotionLibrary, name: str, seed: int = 0, joint_noise: float = 0.0,
             transform: Callable[[Motion], Motion] | None = None) -> dict[str, float]:
@@ -101,7 +104,10 @@ class ClipEvaluator:
         (first_fall_s [s] from the start, None when it did not). `joint_noise` [rad]: the
         standard deviation of noise on the first frame's hinge angles, drawn from `seed`
         (which also seeds the boxes' throws). `transform`: see `reference`."""
-        (q, qd, ref), own = reference(library, name, self.frames, transform)
+        cache_key = (id(library), name, transform)
+        if cache_key not in self._references:
+            self._references[cache_key] = reference(library, name, self.frames, transform)
+        (q, qd, ref), own = self._references[cache_key]
         key = jax.random.PRNGKey(seed)
         noise = jax.random.normal(jax.random.fold_in(key, 1), (q.shape[1] - 7,))
         q0 = q[0].at[7:].add(joint_noise * noise)
