@@ -11,13 +11,17 @@ import numpy as np
 import pytest
 
 from core.actor.actor import Actor, ActorConfig
+from core.actor.collect_plans import collect_plans, save_plans
 from core.actor.offline import generate
 from core.actor.session import Session
 from core.actor.targets import plan_targets, waypoint_request
+from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.rotations import yaw_quat
 from core.sim.assist import AssistConfig
+from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import load_tracker
+from core.skills.references import load_plans
 
 # Short plans and few DDIM steps: these tests check the loop, not the motion quality.
 FAST = ActorConfig(plan_frames=40, execute_frames=20, history_frames=5, lookahead_frames=5,
@@ -201,3 +205,30 @@ def test_the_root_assist_holds_the_character_up(actor: Actor):
                                                              seed=1).events)
              for name, a in (("plain", actor), ("held", held))}
     assert falls["plain"] >= 1 and falls["held"] == 0, falls
+
+
+def test_collected_plans_start_where_tracking_them_starts(actor: Actor, tmp_path: Path):
+    """Plans of the waypoint task for tracker training: each from its last history frame,
+    the first one from the standing start, saved and read back as motions."""
+    with pytest.raises(ValueError, match="seed 0"):
+        collect_plans(actor, episodes=1, seed=0, progress=False)
+    plans, summary = collect_plans(actor, episodes=2, seed=1, seconds=1.5, progress=False)
+    again, _ = collect_plans(actor, episodes=2, seed=1, seconds=1.5, progress=False)
+    assert len(plans) >= 4 and summary["falls"] >= 0  # two episodes, each replanned
+    for plan, same in zip(plans, again, strict=True):
+        np.testing.assert_array_equal(plan, same)  # seeded: the same plans
+    # An episode's first plan starts at the standing state (its one history frame).
+    np.testing.assert_allclose(plans[0][0], np.asarray(humanoid_q(actor.standing())),
+                               atol=1e-5)
+    # A continuation's first frame is a simulated frame of the episode: the rollout's.
+    rollout = generate(actor, WAYPOINT_TEXT, 1.5,
+                       [tuple(map(float, waypoint_targets(1, np.random.default_rng(1))[0]))],
+                       seed=1000)
+    plan = rollout.plans[1]
+    np.testing.assert_allclose(plans[1][0], rollout.q[plan["start_frame"]], atol=1e-5)
+    save_plans(tmp_path / "plans.npz", plans, {"plans": len(plans)})
+    motions, about = load_plans(tmp_path / "plans.npz")
+    assert about == {"plans": len(plans)} and [m.name for m in motions][:2] == \
+        ["plan_0000", "plan_0001"]
+    for motion, plan in zip(motions, plans, strict=True):
+        np.testing.assert_allclose(motion.q, plan, atol=1e-6)

@@ -18,7 +18,13 @@ from core.sim.simulator import SimConfig, humanoid_q, init, load_system
 from core.skills.checkpoint import export_checkpoint
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
-from core.skills.references import build_bank, normalizer_from_bank, window_starts
+from core.skills.references import (
+    build_bank,
+    load_plans,
+    make_start_sampler,
+    normalizer_from_bank,
+    window_starts,
+)
 from core.skills.train import (
     TrainConfig,
     balance_error,
@@ -200,7 +206,44 @@ def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, ro
     assert error_fitted < 0.8 * error_init
 
 
-def test_training_logs_every_term_and_resumes(tmp_path):
+def _plans_file(library: MotionLibrary, path) -> None:
+    """Two stand-in 'plans' (pieces of the run, turned and moved) as collect_plans saves them."""
+    from core.actor.collect_plans import save_plans
+
+    run = library.motion("run", 3.0).q.astype(np.float32)  # looped to 3 s (90 frames)
+    turned = run[10:50].copy()
+    turned[:, :2] += 3.0
+    save_plans(path, [run[:40], turned], {"plans": 2, "episodes": 1, "flags_reached": 0,
+                                          "command": "stand-in"})
+
+
+def test_plans_join_the_bank_and_get_their_share_of_windows(library: MotionLibrary, tmp_path):
+    _plans_file(library, tmp_path / "plans.npz")
+    plans, about = load_plans(tmp_path / "plans.npz")
+    assert about["command"] == "stand-in"
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",), plans=plans)
+    assert bank.names == ("walk", "plan_0000", "plan_0001") and bank.num_library_clips == 1
+    clip = np.asarray(bank.clip_id)
+    for index, plan in enumerate(plans, start=1):
+        rows = clip == index
+        np.testing.assert_allclose(np.asarray(bank.q[rows]), plan.q, atol=1e-6)
+        # Link states by forward kinematics of the plan, as the product's plan targets.
+        np.testing.assert_allclose(np.asarray(bank.links.pos[rows]), plan.link_pos, atol=1e-5)
+    length = 20
+    for share, expect_plan in ((0.0, 0.0), (1.0, 1.0), (0.5, 0.5)):
+        starts = np.asarray(make_start_sampler(bank, length, share)(jax.random.PRNGKey(0),
+                                                                     4000))
+        from_plan = clip[starts] > 0
+        assert abs(from_plan.mean() - expect_plan) < 0.03, share
+        # Every window stays inside one clip or plan.
+        assert np.all(clip[starts] == clip[starts + length - 1])
+    # Both plans are drawn, each start a valid one.
+    drawn = set(clip[np.asarray(make_start_sampler(bank, length, 1.0)(jax.random.PRNGKey(1),
+                                                                      200))])
+    assert drawn == {1, 2}
+
+
+def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
                      pose_weight=0.5, clips=("walk", "run"), loop_seconds=3.0)
@@ -231,17 +274,24 @@ def test_training_logs_every_term_and_resumes(tmp_path):
     export_checkpoint(tmp_path, tmp_path / "experiment")
     assert (tmp_path / "experiment" / "training.png").stat().st_size > 0
     assert "![training curve](training.png)" in (tmp_path / "experiment" / "card.md").read_text()
-    # Continued on the walk alone (feet pinned), the network keeps the statistics it was
-    # trained with, and the card names the run it started from and the pinning.
-    continued = train(replace(config, iterations=4, clips=("walk",), pin_feet=True), skill, sim,
-                      tmp_path / "continued", progress=False, init_from=tmp_path / "export")
+    # Continued on the walk alone (feet pinned) and plans, the network keeps the statistics
+    # it was trained with, and the card names the run it started from, the pinning and the
+    # plans.
+    _plans_file(library, tmp_path / "plans.npz")
+    continued = train(replace(config, iterations=4, clips=("walk",), pin_feet=True,
+                              plans=str(tmp_path / "plans.npz"), plan_share=0.75),
+                      skill, sim, tmp_path / "continued", progress=False,
+                      init_from=tmp_path / "export")
     assert continued.iteration == 4
     export_checkpoint(tmp_path / "continued", tmp_path / "continued_export")
     card = (tmp_path / "continued_export" / "card.md").read_text()
     assert (f"Started from the checkpoint {tmp_path / 'export'}, itself made by "
             "`.venv/bin/python -m core.skills.train --iterations 3 --batch 1") in card
-    assert "--lead-in 2 --pin-feet --action-scale 1.5" in card
+    assert (f"--lead-in 2 --pin-feet --plans {tmp_path / 'plans.npz'} --plan-share 0.75 "
+            "--action-scale 1.5") in card
     assert ("(clips walk; loops extended to 3 s; stance feet pinned by "
-            "core/data/foot_contact.py)") in card
+            "core/data/foot_contact.py; 75% of the windows from 2 planner plans in "
+            f"{tmp_path / 'plans.npz'} (made by `stand-in`; that tracker reached 0 of 1 flags))"
+            ) in card
     assert (load_json(tmp_path / "continued" / "normalizer.json")
             == load_json(tmp_path / "normalizer.json"))

@@ -86,7 +86,7 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "learning_rate": "--learning-rate", "balance_weight": "--balance-weight",
                "pos_weight": "--pos-weight", "pose_weight": "--pose-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in",
-               "pin_feet": "--pin-feet"}
+               "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
@@ -100,8 +100,10 @@ def command_flags(progress: dict) -> str:
     # module (library, warm start, optimiser) is only needed when exporting.
     from core.skills.train import TrainConfig
 
-    def flag_text(flag: str, value: float | bool) -> str:
-        return f" {flag}" if isinstance(value, bool) else f" {flag} {value:g}"
+    def flag_text(flag: str, value: float | bool | str) -> str:
+        if isinstance(value, bool):
+            return f" {flag}"
+        return f" {flag} {value}" if isinstance(value, str) else f" {flag} {value:g}"
 
     flags = [flag_text(flag, progress[group][name])
              for group, table, defaults in (("train", TRAIN_FLAGS, TrainConfig()),
@@ -200,6 +202,12 @@ def _data_line(progress: dict) -> str:
              f"loops extended to {train['loop_seconds']:g} s"]
     if train.get("pin_feet"):
         parts.append("stance feet pinned by core/data/foot_contact.py")
+    if train.get("plans"):
+        about = progress.get("plans") or {}
+        parts.append(f"{train['plan_share']:.0%} of the windows from {about.get('plans', '?')} "
+                     f"planner plans in {train['plans']} (made by `{about.get('command', '?')}`;"
+                     f" that tracker reached {about.get('flags_reached', '?')} of "
+                     f"{about.get('episodes', '?')} flags)")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 
 

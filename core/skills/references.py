@@ -1,13 +1,16 @@
 """Reference motions for the tracker, as flat arrays the training loop can index in JAX.
 
 Every library clip (mirrored ones included) is laid end to end: looping clips extended to
-`loop_seconds`, one-shot clips as they are. A window of `length` frames starting at a valid
-index never crosses into the next clip.
+`loop_seconds`, one-shot clips as they are; optionally followed by plans the planner made
+(`load_plans`, written by core/actor/collect_plans.py). A window of `length` frames starting
+at a valid index never crosses into the next clip.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -27,7 +30,8 @@ class ReferenceBank(NamedTuple):
     qd: jax.Array  # (N, 34)
     links: LinkState  # (N, 13, ...) world-frame link states
     clip_id: jax.Array  # (N,) int32, index into `names`
-    names: tuple[str, ...]
+    names: tuple[str, ...]  # library clips first, then any plans
+    num_library_clips: int  # names[:num_library_clips] are library clips
 
     def window(self, start: jax.Array, length: int) -> tuple[jax.Array, jax.Array, LinkState]:
         """q (length, 35), qd (length, 34) and link states of frames start .. start+length-1."""
@@ -37,21 +41,32 @@ class ReferenceBank(NamedTuple):
 
 def build_bank(library: MotionLibrary, loop_seconds: float = 10.0,
                names: tuple[str, ...] | None = None,
-               transform: Callable[[Motion], Motion] | None = None) -> ReferenceBank:
-    """All clips (or `names`) end to end, float32; `transform` (e.g.
-    `core.data.foot_contact.pin_feet`) edits each clip first, after looping."""
+               transform: Callable[[Motion], Motion] | None = None,
+               plans: Sequence[Motion] = ()) -> ReferenceBank:
+    """All clips (or `names`) end to end, then `plans`, float32; `transform` (e.g.
+    `core.data.foot_contact.pin_feet`) edits each library clip first, after looping."""
     names = names or library.names
-    parts = []
-    for i, name in enumerate(names):
-        m = library.motion(name, loop_seconds if library.is_loop(name) else None)
-        if transform is not None:
-            m = transform(m)
-        parts.append((m.q, m.qd, m.link_pos, m.link_rot, m.link_vel, m.link_ang_vel,
-                      np.full(m.num_frames, i)))
+    clips = [library.motion(name, loop_seconds if library.is_loop(name) else None)
+             for name in names]
+    if transform is not None:
+        clips = [transform(m) for m in clips]
+    parts = [(m.q, m.qd, m.link_pos, m.link_rot, m.link_vel, m.link_ang_vel,
+              np.full(m.num_frames, i)) for i, m in enumerate([*clips, *plans])]
     q, qd, pos, rot, vel, ang, clip = (np.concatenate(x) for x in zip(*parts, strict=True))
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     return ReferenceBank(f32(q), f32(qd), LinkState(f32(pos), f32(rot), f32(vel), f32(ang)),
-                         jnp.asarray(clip, jnp.int32), tuple(names))
+                         jnp.asarray(clip, jnp.int32),
+                         (*names, *(m.name for m in plans)), len(names))
+
+
+def load_plans(path: Path) -> tuple[list[Motion], dict]:
+    """The plans of a core/actor/collect_plans.py file as motions named plan_0000, ... (link
+    states by forward kinematics, velocities by finite differences, as `plan_targets` makes
+    a plan's targets in the product), and the file's record of how it was made."""
+    with np.load(path) as data:
+        q, lengths, about = data["q"], data["lengths"], json.loads(str(data["about"]))
+    pieces = np.split(q.astype(np.float64), np.cumsum(lengths)[:-1])
+    return [Motion(f"plan_{i:04d}", p) for i, p in enumerate(pieces)], about
 
 
 def window_starts(bank: ReferenceBank, length: int) -> np.ndarray:
@@ -60,6 +75,26 @@ def window_starts(bank: ReferenceBank, length: int) -> np.ndarray:
     n = len(clip)
     starts = np.arange(max(n - length + 1, 0))
     return starts[clip[starts] == clip[starts + length - 1]]
+
+
+def make_start_sampler(bank: ReferenceBank, length: int, plan_share: float
+                       ) -> Callable[[jax.Array, int], jax.Array]:
+    """sample(key, n) -> (n,) window starts of `length` frames: uniform over the library
+    clips' frames, and with probability `plan_share` per window over the plans' instead
+    (when the bank has any that are long enough)."""
+    starts = window_starts(bank, length)
+    from_plan = np.asarray(bank.clip_id)[starts] >= bank.num_library_clips
+    clip_starts, plan_starts = jnp.asarray(starts[~from_plan]), jnp.asarray(starts[from_plan])
+    if len(plan_starts) == 0 or plan_share <= 0.0:
+        return lambda key, n: jax.random.choice(key, clip_starts, (n,))
+
+    def sample(key: jax.Array, n: int) -> jax.Array:
+        share_key, plan_key, clip_key = jax.random.split(key, 3)
+        pick_plan = jax.random.uniform(share_key, (n,)) < plan_share
+        return jnp.where(pick_plan, jax.random.choice(plan_key, plan_starts, (n,)),
+                         jax.random.choice(clip_key, clip_starts, (n,)))
+
+    return sample
 
 
 def normalizer_from_bank(bank: ReferenceBank) -> Normalizer:

@@ -36,7 +36,13 @@ from core.sim.falls import HEAD
 from core.sim.simulator import SimConfig, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
-from core.skills.references import ReferenceBank, build_bank, normalizer_from_bank, window_starts
+from core.skills.references import (
+    ReferenceBank,
+    build_bank,
+    load_plans,
+    make_start_sampler,
+    normalizer_from_bank,
+)
 from core.skills.tracker import Normalizer, reference_target, sim_link_state, track
 from core.skills.warm_start import warm_start
 
@@ -65,6 +71,11 @@ class TrainConfig:
     # Hold each stance foot's ankle where it settles (core.data.foot_contact.pin_feet): the
     # captured stance feet slide, which a simulated foot cannot follow (docs/tracker.md).
     pin_feet: bool = False
+    # Plans the planner made in the waypoint task (core/actor/collect_plans.py, .npz), added
+    # to the windows: in the product the tracker follows plans, started from standing after
+    # every reset, not the clips (docs/tracker.md, session 14). "" = none.
+    plans: str = ""
+    plan_share: float = 0.5  # fraction of windows drawn from the plans (when there are plans)
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -274,8 +285,9 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     """Run (or resume) training in `run_dir`; returns the final state. A new run starts from
     the exported checkpoint `init_from` when given (fresh optimizer moments)."""
     library = load_library()
+    plans, plans_about = load_plans(Path(config.plans)) if config.plans else ([], None)
     bank = build_bank(library, config.loop_seconds, config.clips or None,
-                      pin_feet if config.pin_feet else None)
+                      pin_feet if config.pin_feet else None, plans)
     loaded = None
     if init_from is not None:
         from core.skills.checkpoint import load_tracker
@@ -284,7 +296,8 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     # A continued network keeps the input statistics it was trained with, whatever clips
     # this run draws from.
     norm = normalizer_from_bank(bank) if loaded is None else loaded.norm
-    starts = jnp.asarray(window_starts(bank, config.lead_in + config.window + 1))
+    sample_starts = make_start_sampler(bank, config.lead_in + config.window + 1,
+                                       config.plan_share)
     sys = load_system(sim_config)
     model = SkillCVAE(skill)
     optimizer = make_optimizer(config)
@@ -305,7 +318,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     @jax.jit
     def update(params, opt_state, key):
         pick_key, roll_key = jax.random.split(key)
-        start = jax.random.choice(pick_key, starts, (config.batch,))
+        start = sample_starts(pick_key, config.batch)
         # Windows one after another (lax.map), not vmapped: batched, every window pays for
         # the others' contact-solver work and selects (measured 2x slower on 2 cores).
         grads, metrics, norms = jax.lax.map(
@@ -324,7 +337,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     state = TrainState(params, optimizer.init(params), first_iteration,
                        jax.random.PRNGKey(config.seed + 1 + first_iteration))
     configs = {"train": asdict(config), "skill": asdict(skill), "sim": asdict(sim_config),
-               "library_hash": library.content_hash(),
+               "library_hash": library.content_hash(), "plans": plans_about,
                "init_from": None if init_from is None else str(init_from)}
     resumed = load_run(run_dir, state)
     if resumed is not None:
@@ -392,6 +405,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pin-feet", action="store_true",
                         help="train on the clips with their stance feet pinned "
                              "(core.data.foot_contact)")
+    parser.add_argument("--plans", default=TrainConfig.plans,
+                        help="also draw windows from these planner plans (an .npz of "
+                             "core.actor.collect_plans)")
+    parser.add_argument("--plan-share", type=float, default=TrainConfig.plan_share,
+                        help="fraction of the windows drawn from --plans")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--limit-total-torque", action="store_true",
                         help="clip the whole PD torque to the limit (DeepMimic), not only the "
@@ -418,7 +436,8 @@ def main(argv: list[str] | None = None) -> None:
                      learning_rate=args.learning_rate, balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
-                     clips=tuple(args.clips), pin_feet=args.pin_feet)
+                     clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
+                     plan_share=args.plan_share)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,

@@ -1,0 +1,91 @@
+"""The planner's own plans, as the tracker meets them, saved for tracker training.
+
+    .venv/bin/python -m core.actor.collect_plans --out runs/plans.npz [--episodes 40]
+        [--seed 1] [--tracker DIR]
+
+The tracker is trained on the motion library, but in the product it tracks plans: gaits the
+planner starts from standing, again after every reset, and continuations inpainted on the
+history the simulation left (docs/tracker.md, session 13: more time up on the clips gave
+fewer flags). This runs episodes of the waypoint task of `bench.actor` (planner + tracker +
+physics, "a person walks forward", a flag uniform in the 6 m square) and keeps every plan
+that was joined, from its last history frame (where tracking it starts) to its end.
+
+The benchmark draws its flags with seed 0 and samples episode k with seed k (k < 50); here
+the flags come from `--seed` (refused if 0) and episode k samples with 1000 x seed + k, so
+the plans never share a flag or a sampling key with the benchmark's episodes.
+
+File: q (sum of T, 35) float32 world [m, rad], lengths (P,) int, and `about`, a JSON string
+of how it was made (`load_plans` in core/skills/references.py reads it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from core.actor.actor import Actor
+from core.actor.offline import generate
+from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
+from core.planner.planner import Planner
+from core.skills.checkpoint import DEFAULT_DIR, load_tracker
+
+
+def collect_plans(actor: Actor, episodes: int, seed: int, seconds: float = 10.0,
+                  instruction: str = WAYPOINT_TEXT,
+                  progress: bool = True) -> tuple[list[np.ndarray], dict]:
+    """Plans q (T_i, 35) world [m, rad] of `episodes` waypoint episodes, each from the frame
+    tracking it starts at, and a summary (flags reached, falls)."""
+    if seed == 0:
+        raise ValueError("seed 0 draws bench.actor's flags: pick another")
+    targets = waypoint_targets(episodes, np.random.default_rng(seed))
+    plans, reached, falls = [], 0, 0
+    for k, target in enumerate(tqdm(targets, desc="episodes", disable=not progress)):
+        rollout = generate(actor, instruction, seconds, [tuple(map(float, target))],
+                           seed=1000 * seed + k)
+        plans += [plan["q"][plan["history_frames"] - 1:].astype(np.float32)
+                  for plan in rollout.plans]
+        reached += rollout.waypoints_reached[0] is not None
+        falls += sum(event["type"] == "fell" for event in rollout.events)
+    return plans, {"flags_reached": int(reached), "falls": int(falls)}
+
+
+def save_plans(path: Path, plans: list[np.ndarray], about: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, q=np.concatenate(plans),
+                        lengths=np.array([len(p) for p in plans]), about=json.dumps(about))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=1, help="flags and sampling keys (not 0)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of an episode")
+    parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
+                        help="tracker that executes the plans (default: the committed one)")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    actor = Actor(Planner.load(), load_tracker(args.tracker))
+    actor.warm_up()
+    plans, summary = collect_plans(actor, args.episodes, args.seed, args.seconds)
+    tracker = args.tracker.resolve()  # named from the repository root when inside it
+    if tracker.is_relative_to(Path.cwd()):
+        tracker = tracker.relative_to(Path.cwd())
+    flags = {"episodes": args.episodes, "seed": args.seed, "seconds": args.seconds,
+             "tracker": tracker}
+    about = {"command": "python -m core.actor.collect_plans "
+                        + " ".join(f"--{k} {v}" for k, v in flags.items()),
+             "instruction": WAYPOINT_TEXT, "episodes": args.episodes, **summary,
+             "plans": len(plans), "frames": int(sum(map(len, plans))),
+             "seconds": time.perf_counter() - start}
+    save_plans(args.out, plans, about)
+    print(json.dumps(about))
+
+
+if __name__ == "__main__":
+    main()
