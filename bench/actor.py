@@ -16,16 +16,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from core.actor.actor import Actor, ActorConfig
-from core.actor.offline import generate
-from core.eval.benchmark_tasks import waypoint_targets
+from core.actor.offline import waypoint_episodes
+from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.sim.assist import AssistConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 
-INSTRUCTION = "a person walks forward"
+INSTRUCTION = WAYPOINT_TEXT
 SEED = 0
 
 
@@ -47,9 +46,7 @@ def main() -> None:
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
     reached, frames, falls, wall = [], [], 0, []
-    for k, target in enumerate(tqdm(targets, desc="waypoints")):
-        rollout = generate(actor, INSTRUCTION, args.seconds, [tuple(map(float, target))],
-                           seed=SEED + k)
+    for rollout in waypoint_episodes(actor, INSTRUCTION, args.seconds, targets, SEED):
         hit = rollout.waypoints_reached[0]
         reached.append(hit is not None)
         if hit is not None:

@@ -26,10 +26,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from core.actor.actor import Actor
-from core.actor.offline import generate
+from core.actor.offline import waypoint_episodes
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
@@ -44,9 +43,8 @@ def collect_plans(actor: Actor, episodes: int, seed: int, seconds: float = 10.0,
         raise ValueError("seed 0 draws bench.actor's flags: pick another")
     targets = waypoint_targets(episodes, np.random.default_rng(seed))
     plans, reached, falls = [], 0, 0
-    for k, target in enumerate(tqdm(targets, desc="episodes", disable=not progress)):
-        rollout = generate(actor, instruction, seconds, [tuple(map(float, target))],
-                           seed=1000 * seed + k)
+    for rollout in waypoint_episodes(actor, instruction, seconds, targets, 1000 * seed,
+                                     progress):
         plans += [plan["q"][plan["history_frames"] - 1:].astype(np.float32)
                   for plan in rollout.plans]
         reached += rollout.waypoints_reached[0] is not None

@@ -9,11 +9,13 @@ always gives the same motion.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from core.actor.actor import Actor
 from core.actor.session import PlanResult, Session
@@ -51,6 +53,15 @@ def generate(actor: Actor, instruction: str, seconds: float,
         return _generate(Session(actor, seed=seed, instruction=instruction,
                                  planner_pool=pool, on_plan=record),
                          plans, seconds, waypoints, start)
+
+
+def waypoint_episodes(actor: Actor, instruction: str, seconds: float, targets: np.ndarray,
+                      first_seed: int, progress: bool = True) -> Iterator[Rollout]:
+    """One `generate` episode per flag of targets (N, 2) [m], episode k sampled with seed
+    first_seed + k (the waypoint task of bench.actor and core.actor.collect_plans)."""
+    for k, target in enumerate(tqdm(targets, desc="waypoints", disable=not progress)):
+        yield generate(actor, instruction, seconds, [tuple(map(float, target))],
+                       seed=first_seed + k)
 
 
 def _generate(session: Session, plans: list[dict[str, Any]], seconds: float,
