@@ -4,7 +4,8 @@ The paper's waypoint task on the whole system (planner + tracker + simulation, a
 `POST /generate` runs it): targets uniform in a 6 m x 6 m square around the start, the
 instruction "a person walks forward", and success when the simulated pelvis comes within
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
-and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint.
+and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint;
+`--path-ease N` and `--seam-blend N` plan with other `ActorConfig` settings.
 Prints a table; with --json the last line is one JSON object.
 """
 
@@ -37,12 +38,18 @@ def main() -> None:
                         help="root assist force cap [N] (default 0: off; core/sim/assist.py)")
     parser.add_argument("--assist-torque", type=float, default=0.0,
                         help="root assist torque cap [N m] (default 0)")
+    parser.add_argument("--path-ease", type=int, default=ActorConfig().path_ease_frames,
+                        help="ActorConfig.path_ease_frames [frames]")
+    parser.add_argument("--seam-blend", type=int, default=ActorConfig().seam_blend_frames,
+                        help="ActorConfig.seam_blend_frames [frames]")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="tracker checkpoint directory (default: the committed one)")
     args = parser.parse_args()
     start = time.perf_counter()
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
-    actor = Actor(Planner.load(), load_tracker(args.tracker), ActorConfig(assist=assist))
+    config = ActorConfig(assist=assist, path_ease_frames=args.path_ease,
+                         seam_blend_frames=args.seam_blend)
+    actor = Actor(Planner.load(), load_tracker(args.tracker), config)
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
     reached, frames, falls, wall = [], [], 0, []
@@ -62,6 +69,8 @@ def main() -> None:
         "generate_seconds_per_episode_median": float(np.median(wall)),
         "ddim_steps": actor.config.ddim_steps,
         "assist": {"max_force": assist.max_force, "max_torque": assist.max_torque},
+        "path_ease_frames": config.path_ease_frames,
+        "seam_blend_frames": config.seam_blend_frames,
         "tracker": str(args.tracker),
         "bench_seconds": time.perf_counter() - start,
     }

@@ -10,14 +10,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bench.tracker_plans import standing_plans, summarise, track_plans
 from core.actor.actor import Actor, ActorConfig
 from core.actor.collect_plans import collect_plans, save_plans
 from core.actor.offline import generate
 from core.actor.session import Session
-from core.actor.targets import plan_targets, waypoint_request
+from core.actor.targets import blend_seam, plan_targets, waypoint_request
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
-from core.rotations import yaw_quat
+from core.rotations import heading_angle, yaw_quat
 from core.sim.assist import AssistConfig
 from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import load_tracker
@@ -53,6 +54,9 @@ def test_waypoint_request_sizes_the_plan_and_clamps_far_flags():
     assert frames == 196
     _, frames = waypoint_request(history, np.array([1.0, 2.1]), 1.2, 196, 45)
     assert frames == 45
+    # An eased path (15 frames in, 15 out) loses 15 frames against the cruise: added.
+    _, frames = waypoint_request(history, np.array([1.0, 3.8]), 1.2, 196, 45, ease_frames=15)
+    assert frames == 3 + (45 + 15) / 0.75
 
 
 def test_plan_targets_follow_the_plan():
@@ -67,6 +71,28 @@ def test_plan_targets_follow_the_plan():
     bending = q.copy()
     bending[:, 7 + 17] = -0.02 * np.arange(10)  # the right knee bends at 0.6 rad/s
     np.testing.assert_allclose(plan_targets(bending).rates[:, 17], -0.6, atol=1e-5)
+
+
+def test_a_blended_seam_eases_the_plan_out_of_its_history():
+    """blend_seam: a plan that jumps after its history (turned 0.6 rad, knees bent by 0.5
+    rad, 5 cm lower) leaves the history smoothly and is the plan again after the blend."""
+    history = np.stack([_standing_q(0.0, 0.0, 0.0)] * 3)
+    new = np.stack([_standing_q(0.03 * t, 0.0, 0.6) for t in range(1, 41)])
+    new[:, 7:] = 0.5 + 0.01 * np.arange(40)[:, None]  # moving at 0.3 rad/s
+    new[:, 2] -= 0.05
+    plan = np.concatenate([history, new])
+    blended = blend_seam(plan, 3, 15)
+    np.testing.assert_array_equal(blended[:3], plan[:3])  # the history is kept
+    np.testing.assert_allclose(blended[3 + 15:], plan[3 + 15:], atol=1e-12)  # then the plan
+    np.testing.assert_array_equal(blended[:, :2], plan[:, :2])  # the path is untouched
+    hinge_steps = np.abs(np.diff(blended[2:20, 7:], axis=0)).max(axis=1)
+    assert hinge_steps.max() < 0.06  # 0.5 rad spread over the blend, not one frame
+    turns = [2 * np.arccos(min(abs(float(np.dot(a, b))), 1.0))
+             for a, b in zip(blended[2:20, 3:7], blended[3:21, 3:7], strict=True)]
+    assert max(turns) < 0.07 and abs(float(heading_angle(blended[20, 3:7])) - 0.6) < 1e-6
+    assert np.all(np.abs(np.diff(blended[2:20, 2])) < 0.006)
+    np.testing.assert_allclose(np.linalg.norm(blended[:, 3:7], axis=1), 1.0)
+    np.testing.assert_array_equal(blend_seam(plan, 3, 0), plan)
 
 
 def test_generate_is_continuous_across_replans(actor: Actor):
@@ -232,3 +258,29 @@ def test_collected_plans_start_where_tracking_them_starts(actor: Actor, tmp_path
         ["plan_0000", "plan_0001"]
     for motion, plan in zip(motions, plans, strict=True):
         np.testing.assert_allclose(motion.q, plan, atol=1e-6)
+
+
+def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
+    """bench.tracker_plans: its plan k is the first plan of the waypoint episode generated
+    with flag k and seed + k, and trackers follow each plan from rest to its end."""
+    flags = np.array([[0.3, 0.0], [2.5, -2.0]], np.float32)
+    plans = standing_plans(actor, flags, seed=3, progress=False)
+    for k, flag in enumerate(flags):
+        rollout = generate(actor, WAYPOINT_TEXT, 0.5, [tuple(map(float, flag))], seed=3 + k)
+        np.testing.assert_allclose(plans[k], rollout.plans[0]["q"], atol=1e-5)
+    assert len(plans[1]) > len(plans[0])  # sized to the flag's distance
+    # A plan that stands still is followed to its end, reaching only a flag within 0.5 m.
+    still = np.repeat(plans[0][:1], 40, axis=0)
+    rows = track_plans(actor.tracker, [still, still, plans[1]],
+                       np.concatenate([flags, flags[1:]]), progress=False)
+    for row in rows[:2]:
+        assert not row["fell"] and row["up_at_execute"] and row["execute_error_m"] < 0.05
+        assert row["time_up_s"] == row["plan_s"] == 39 / 30
+    assert [row["reached"] for row in rows[:2]] == [True, False]
+    walk = rows[2]
+    assert walk["plan_s"] == (len(plans[1]) - 1) / 30
+    assert 0 < walk["time_up_s"] <= walk["plan_s"]
+    assert walk["fell"] or walk["time_up_s"] == walk["plan_s"]
+    summary = summarise(rows)
+    assert summary["followed_to_end"] == 2 + (not walk["fell"])
+    assert summary["flags_reached"] == 1 + walk["reached"]

@@ -33,6 +33,7 @@ from core.planner.planner import (
     Planner,
     guidance_scales,
     inpainting_targets,
+    path_steps,
     place_in_world,
     waypoint_pinned_frames,
 )
@@ -239,6 +240,30 @@ def test_waypoint_inpainting_pins_a_straight_path_and_guides_the_heading() -> No
     assert (scales[..., ROOT_XY] == 0).all() and (scales[..., heading] == 0).all()
     assert (scales[..., 11:] == 2.5).all()
     assert (guidance_scales(2, 2.5, None) == 2.5).all()
+
+
+def test_an_eased_path_starts_at_the_historys_pace_and_stops_at_the_target() -> None:
+    """path_ease: the path leaves the history at its pace (at rest after a reset), eases to
+    a cruise and comes to rest at the target; it still covers the distance exactly."""
+    steps = path_steps(100, 3.0, 0.0, 15)
+    assert steps.sum() == pytest.approx(3.0)
+    assert steps[0] < 0.002 and steps[-1] < 0.002  # from rest, to rest [m per frame]
+    np.testing.assert_allclose(steps[15:85], steps[50])  # one cruise between the ramps
+    assert np.all(np.diff(steps[:16]) > 0) and steps[50] > 3.0 / 100
+    moving = path_steps(100, 3.0, 0.04, 15)  # 1.2 m/s in the history
+    assert moving[0] == pytest.approx(0.04, rel=0.02) and moving.sum() == pytest.approx(3.0)
+    np.testing.assert_allclose(path_steps(100, 3.0, 0.04, 0), 0.03)  # ease 0: constant
+    short = path_steps(10, 3.0, 0.0, 15)  # ramps of at most half the path each
+    assert short.sum() == pytest.approx(3.0) and short[0] < short[4]
+    # In the inpainted root path: a standing history's first planned steps are small.
+    target = np.array([3.0, 4.0], np.float32)
+    history = np.zeros((1, 35))
+    history[0, 2], history[0, 3] = 0.9, 1.0
+    _, raw, _, _, _ = inpainting_targets(1, 196, 100, history, target, 50, path_ease=15)
+    n = waypoint_pinned_frames(100)
+    path = np.linalg.norm(np.diff(raw[0, :100 - n + 1, ROOT_XY], axis=0), axis=1)
+    assert path[0] < 0.002 and path[-1] < 0.002 and path.sum() == pytest.approx(5.0, rel=1e-4)
+    np.testing.assert_allclose(raw[0, 100 - n:100, ROOT_XY], np.broadcast_to(target, (n, 2)))
 
 
 def test_root_weight_emphasises_root_trajectory_errors() -> None:

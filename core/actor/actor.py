@@ -58,6 +58,15 @@ class ActorConfig:
     guidance: float = 2.5  # classifier-free guidance scale
     waypoint_reach_m: float = 0.5  # a flag counts as reached within this [m] (pelvis, ground)
     waypoint_speed_m_s: float = 1.2  # assumed travel speed when sizing a plan to a flag
+    # Frames over which a waypoint path eases from the history's pace to the travel speed
+    # and to rest at the flag (Planner.plan's path_ease; 0: full speed from the first frame).
+    path_ease_frames: int = 0
+    # Frames over which a plan's first new frames are eased out of its history's last
+    # (core.actor.targets.blend_seam; 0: the planner's frames as sampled). 30 (1 s): the
+    # committed tracker stays up 1.34 s instead of 1.07 s on the first plans from standing
+    # (45, 60: 1.40, 1.34 s), and falls 257 instead of 305 times in bench.actor
+    # (docs/tracker.md, session 15).
+    seam_blend_frames: int = 30
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset

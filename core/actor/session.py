@@ -8,7 +8,9 @@ Each `step` is one closed-loop control step (Algorithm 1): z = encoder(sim state
 planned frame), a = decoder(sim state, z), physics. Plans are autoregressive (Sec. 3.4):
 a plan of `plan_frames` is executed for `execute_frames`, then the next one, inpainted with
 the latest `history_frames` *simulated* frames as its history, takes over, so motion of any
-length is continuous and the plan follows what really happened in the physics.
+length is continuous and the plan follows what really happened in the physics. The
+planner's first new frames need not continue the history's body and heading, so they are
+eased out of it over `seam_blend_frames` (`core.actor.targets.blend_seam`).
 
 With a planner pool, plans are computed in the background while the character keeps
 tracking the current plan; the next plan is started `lookahead_frames` early and joined at
@@ -38,7 +40,7 @@ import jax
 import numpy as np
 
 from core.actor.actor import Actor
-from core.actor.targets import frame_at, plan_targets, waypoint_request
+from core.actor.targets import blend_seam, frame_at, plan_targets, waypoint_request
 from core.rotations import heading_angle
 from core.sim.falls import has_fallen
 from core.sim.simulator import humanoid_q, link_frames
@@ -73,6 +75,33 @@ class Frame:
     flag_index: int | None  # the flag being headed for, None without flags / all reached
     events: list[dict[str, Any]] = field(default_factory=list)
     box: tuple[np.ndarray, np.ndarray] | None = None  # thrown box pos (3,) [m], rot (4,) wxyz
+
+
+def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
+                flag_xy: np.ndarray | None, key: jax.Array
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The plan a session samples: history (k, 35) world [m, rad] inpainted, towards the
+    flag flag_xy (2,) world [m] if any (`waypoint_request` sizes it), else `plan_frames`,
+    its first new frames eased out of the history (`blend_seam`).
+    Returns (q (T, 35) world, frames [0, k) the history; the inpainted waypoint (2,) world
+    [m], None without a flag)."""
+    c = actor.config
+    waypoint, frames = None, c.plan_frames
+    if flag_xy is not None:
+        waypoint, frames = waypoint_request(history, flag_xy, c.waypoint_speed_m_s,
+                                            actor.max_frames, c.min_plan_frames,
+                                            c.path_ease_frames)
+    plan = actor.planner.plan(instruction, frames, key, ddim_steps=c.ddim_steps,
+                              guidance=c.guidance, history=history, waypoint=waypoint,
+                              path_ease=c.path_ease_frames)
+    waypoint_world = None if waypoint is None else np.asarray(
+        plan.frame.xy_to_world(np.asarray(waypoint, np.float64)))
+    return blend_seam(plan.in_world(), len(history), c.seam_blend_frames), waypoint_world
+
+
+def first_plan_key(seed: int) -> jax.Array:
+    """The key of the first plan of `Session(actor, seed)` (its first split of the seed)."""
+    return jax.random.split(jax.random.PRNGKey(seed))[1]
 
 
 class Session:
@@ -255,18 +284,8 @@ class Session:
     def _sample(self, instruction: str, history: np.ndarray, flag: int | None,
                 flag_xy: np.ndarray | None, key: jax.Array, generation: int,
                 requested_at: int) -> PlanResult:
-        c = self.config
         start = time.perf_counter()
-        waypoint, frames = None, c.plan_frames
-        if flag_xy is not None:
-            waypoint, frames = waypoint_request(history, flag_xy, c.waypoint_speed_m_s,
-                                                self.actor.max_frames, c.min_plan_frames)
-        plan = self.actor.planner.plan(instruction, frames, key, ddim_steps=c.ddim_steps,
-                                       guidance=c.guidance, history=history,
-                                       waypoint=waypoint)
-        q = plan.in_world()
-        waypoint_world = None if waypoint is None else np.asarray(
-            plan.frame.xy_to_world(np.asarray(waypoint, np.float64)))
+        q, waypoint_world = sample_plan(self.actor, instruction, history, flag_xy, key)
         return PlanResult(q, plan_targets(q), len(history), requested_at, generation,
                           time.perf_counter() - start, flag, waypoint_world)
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from core.data.motion import Motion
 from core.planner.features import CanonicalFrame
+from core.rotations import quat_conj, quat_mul, quat_slerp
 from core.skills.observation import LinkState
 from core.skills.tracker import TrackTarget, reference_target
 
@@ -34,24 +35,62 @@ def frame_at(target: TrackTarget, index: int) -> TrackTarget:
 
 
 def waypoint_request(history: np.ndarray, flag_xy: np.ndarray, speed_m_s: float,
-                     max_frames: int, min_frames: int) -> tuple[np.ndarray, int]:
+                     max_frames: int, min_frames: int, ease_frames: int = 0
+                     ) -> tuple[np.ndarray, int]:
     """Where to inpaint a flag and how long to plan for it.
 
     history (k, 35) world q (its first frame defines the planner's canonical frame);
     flag_xy (2,) [m] world. The planner reaches its waypoint by 75% of the plan (the last 25%
-    of the frames hold it), so the plan lasts distance / speed / 0.75 after the history; a
-    flag farther than the longest plan allows is approached along the straight line and the
-    next replan goes on from there. Returns (waypoint (2,) canonical [m], plan frames).
+    of the frames hold it), so the plan lasts (distance / speed + the ease) / 0.75 after the
+    history: a path easing in and out over ease_frames each (`Planner.plan(path_ease=)`)
+    loses half of each ramp against the cruise. A flag farther than the longest plan allows
+    is approached along the straight line and the next replan goes on from there. Returns
+    (waypoint (2,) canonical [m], plan frames).
     """
     frame = CanonicalFrame.from_root(history[0, :3], history[0, 3:7])
     k = len(history)
     target = np.asarray(frame.xy_to_canonical(np.asarray(flag_xy, np.float64)))
     start = np.asarray(frame.xy_to_canonical(history[-1, :2]))
-    reach = speed_m_s * 0.75 * (max_frames - k) / 30.0
+    reach = speed_m_s * max(0.75 * (max_frames - k) - ease_frames, 1.0) / 30.0
     offset = target - start
     distance = float(np.linalg.norm(offset))
     if distance > reach:
         target = start + offset * (reach / distance)
         distance = reach
-    frames = k + math.ceil(distance / speed_m_s / 0.75 * 30.0)
+    frames = k + math.ceil((distance / speed_m_s * 30.0 + ease_frames) / 0.75)
     return target.astype(np.float32), int(np.clip(frames, min_frames, max_frames))
+
+
+def blend_seam(q: np.ndarray, history_frames: int, frames: int) -> np.ndarray:
+    """The plan q (T, 35) world with its first `frames` new frames eased out of the history.
+
+    The planner restores the history frames exactly but its first new frame need not
+    continue them: after a standing history (a reset) the first planned step turns the
+    pelvis by 0.42 rad and moves the hinges by 0.17 rad on average, 20x and 9x a later
+    step, and after a simulated history by 0.91 and 0.25 rad (medians over 476 plans of
+    the waypoint task, docs/tracker.md, session 15); a tracker is asked to cover that in
+    1/30 s. Here the seam's offset is carried into the new frames and faded out with a
+    smoothstep over `frames` (offset inertialization, as game animation blends clips):
+    hinges and pelvis height by the gap between the history's last frame and the new
+    frames extrapolated back to it, the pelvis rotation by the turn from the first new
+    frame to the history's last. The pelvis x, y, inpainted along the waypoint path, and
+    the history frames are untouched; frames <= 0 returns q.
+    """
+    k, total = history_frames, len(q)
+    if frames <= 0 or total - k < 2:
+        return q
+    out = np.array(q, np.float64)
+    j = np.arange(1, min(frames, total - k) + 1)
+    rows = k - 1 + j
+    u = j / frames
+    weight = 1.0 - u * u * (3.0 - 2.0 * u)  # 1 at the seam, 0 after `frames`
+    back = 2.0 * out[k] - out[k + 1]  # the new frames extrapolated to the history's last
+    gap = out[k - 1] - back
+    out[rows, 7:] += weight[:, None] * gap[7:]
+    out[rows, 2] += weight * gap[2]
+    turn = quat_mul(out[k - 1, 3:7], quat_conj(out[k, 3:7]))
+    identity = np.array([1.0, 0.0, 0.0, 0.0])
+    partial = quat_slerp(np.broadcast_to(identity, (len(j), 4)), np.broadcast_to(turn, (len(j), 4)),
+                         weight)
+    out[rows, 3:7] = quat_mul(partial, out[rows, 3:7])
+    return out.astype(q.dtype)

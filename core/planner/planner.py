@@ -149,7 +149,8 @@ class Planner:
     def plan(self, texts: str | Sequence[str], num_frames: int | Sequence[int], key: jax.Array,
              *, ddim_steps: int = 50, guidance: float = 2.5, history: np.ndarray | None = None,
              waypoint: np.ndarray | Sequence[float] | None = None,
-             heading_guide: float = HEADING_GUIDE_RELEASE, waypoint_path: bool = True) -> Plan:
+             heading_guide: float = HEADING_GUIDE_RELEASE, waypoint_path: bool = True,
+             path_ease: int = 0) -> Plan:
         """Sample plans of `num_frames` frames (1..max_frames) for one text or a list (B).
 
         num_frames: one length, or for a list of texts one per text (B,): each row is then
@@ -160,7 +161,9 @@ class Planner:
         heading_guide: with a waypoint, the fraction of the schedule (0: none) during which
         the heading is guided to face along the path to it (`inpainting_targets`);
         waypoint_path: False inpaints only the paper's start and end frames (an ablation:
-        our planner then jumps onto the end frames, docs/planner.md).
+        our planner then jumps onto the end frames, docs/planner.md);
+        path_ease: frames over which the waypoint path eases from the history's pace to its
+        cruise and to rest at the target (0: constant pace; `path_steps`).
         Returns a Plan with q (num_frames, 35), or (B, max(num_frames), 35) for a list of texts.
         """
         single = isinstance(texts, str)
@@ -176,7 +179,7 @@ class Planner:
         tokens, token_mask = encode_texts(self.encoder, texts, self.config.text_tokens)
         known, raw, frame, hist, release = inpainting_targets(
             batch, frames, lengths, history, waypoint,
-            round(heading_guide * self.schedule.num_steps), waypoint_path)
+            round(heading_guide * self.schedule.num_steps), waypoint_path, path_ease)
         frame_mask = np.arange(frames)[None] < lengths[:, None]
         q, features = _sample(self.model, self.schedule, self.params, self.stats.mean,
                               self.stats.std, jnp.asarray(tokens), jnp.asarray(token_mask),
@@ -217,6 +220,32 @@ def guidance_scales(batch: int, guidance: float, waypoint: Any) -> np.ndarray:
     return scales
 
 
+def path_steps(intervals: int, distance: float, start_pace: float, ease: int) -> np.ndarray:
+    """Distance [m] covered in each of `intervals` frame steps of a waypoint path of
+    `distance` [m]: from start_pace [m per frame] (the history's) easing to a cruise pace
+    over the first `ease` frames and to rest over the last `ease` (smoothstep ramps, each at
+    most half the path), the cruise set so that the steps add up to the distance; ease 0:
+    one constant pace. Why: a constant pace from the first planned frame starts a plan from
+    standing at full walking speed in one frame (1.2 m/s, and the body's hinges jump 9x
+    their usual per-frame change there), which no simulated character can follow
+    (docs/tracker.md, session 15)."""
+    if ease <= 0 or distance <= 0.0:
+        return np.full(intervals, distance / intervals)
+    t = np.arange(intervals) + 0.5  # the middle of each step [frames]
+    ramp = min(float(ease), intervals / 2.0)
+    up, down = _smoothstep(t / ramp), _smoothstep((intervals - t) / ramp)
+    fading = (1.0 - up) * down * start_pace  # the history's pace, handing over to the cruise
+    shape = up * down
+    cruise = max((distance - fading.sum()) / shape.sum(), 0.0)
+    steps = fading + cruise * shape
+    return steps * (distance / steps.sum())
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 def waypoint_pinned_frames(num_frames: int) -> int:
     """Frames of a plan of `num_frames` whose root x, y waypoint inpainting pins, at the end
     to the target (and, without a history, as many at the start to the origin)."""
@@ -226,7 +255,7 @@ def waypoint_pinned_frames(num_frames: int) -> int:
 def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
                        history: np.ndarray | None,
                        waypoint: np.ndarray | Sequence[float] | None, heading_release: int = 0,
-                       path: bool = True):
+                       path: bool = True, path_ease: int = 0):
     """What `Planner.plan` inpaints for plans of num_frames (one, or (B,) one per row):
     known (B, T, F) bool, their raw feature values (B, T, F), the canonical frame (batched
     when there is a history, else the identity), the history (B, k, 35) float64 as given
@@ -234,8 +263,10 @@ def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
 
     With a waypoint (and `path`), the root x, y of the frames between the start (the origin,
     or the history's last frame) and the pinned target frames is pinned too, on the straight line
-    at constant speed, and (heading_release > 0) their heading is guided to face along it
-    until step heading_release. Why the path: the paper's start and end keyframes alone are
+    at constant speed (path_ease 0) or with the pace of `path_steps` (path_ease > 0: from the
+    history's pace to a cruise and to rest at the target, easing over path_ease frames), and
+    (heading_release > 0) their heading is guided to face along it until step
+    heading_release. Why the path: the paper's start and end keyframes alone are
     too sparse a signal for our planner. It largely ignores noisy root entries (their std
     is 1.8 m, so even at t = 50 the noise is 0.3 m) and its text branch has learnt where a
     motion goes ("walks forward" heads for +x), so plans stayed on their own course and
@@ -274,11 +305,18 @@ def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
             known[row, end:length, ROOT_XY] = True
             raw[row, end:length, ROOT_XY] = target[row]
             if path and end > first:
-                fraction = (np.arange(first, end) - (first - 1)) / (end - (first - 1))
                 offset = target[row] - start
+                distance = float(np.linalg.norm(offset))
+                pace = 0.0  # the history's pace along the path [m per frame]
+                if history is not None and hist.shape[1] >= 2 and distance > 1e-6:
+                    last_step = raw[row, first - 1, ROOT_XY] - raw[row, first - 2, ROOT_XY]
+                    pace = max(float(np.dot(last_step, offset)) / distance, 0.0)
+                steps = path_steps(end - (first - 1), distance, pace, path_ease)
+                fraction = np.cumsum(steps)[:-1] / max(distance, 1e-12)
+                if distance <= 1e-6:
+                    fraction = (np.arange(first, end) - (first - 1)) / (end - (first - 1))
                 known[row, first:end, ROOT_XY] = True
                 raw[row, first:end, ROOT_XY] = start + fraction[:, None] * offset
-                distance = float(np.linalg.norm(offset))
                 if heading_release > 0 and distance > 1e-3:
                     known[row, first:end, HEADING] = True
                     raw[row, first:end, HEADING] = offset / distance

@@ -1,0 +1,163 @@
+"""Trackers on the planner's first plans from standing: `python -m bench.tracker_plans`
+
+    .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...] [--json]
+
+In the waypoint task (`bench.actor`) every episode and every reset starts the character
+standing, and the planner's plan starts a gait from there. The task's falls come about every
+1.7 s whatever the tracker, and one run of 50 flags cannot rank trackers (docs/tracker.md,
+session 14: the binomial standard deviation is about 3 flags). This bench isolates that
+moment without replanning: for each of N flags (drawn as `bench.actor` draws them, from
+`--seed`) the planner plans once from the standing pose at the origin, exactly the first
+plan of `bench.actor`'s episode with that flag and seed (`Session`'s sampling, tested), and
+each tracker follows every plan from the standing state to its end. The planner never sees
+the tracker here, so every tracker is judged on the same references.
+
+Per tracker: mean time up (the first fall against the plan, `core.sim.falls`, or the plan's
+length), plans followed to the end without a fall, plans up for their first 2 s (what a
+session executes of a plan before the next one takes over, `ActorConfig.execute_frames`),
+the mean body-position error over those first 2 s (frames before a fall), and flags reached
+(the pelvis within 0.5 m of it on the ground before any fall). Prints a table; with --json
+the last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from core.actor.actor import Actor, ActorConfig
+from core.actor.session import first_plan_key, sample_plan
+from core.actor.targets import plan_targets
+from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
+from core.planner.planner import Planner
+from core.sim.simulator import humanoid_q
+from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
+from core.skills.evaluate import make_rollout, time_up, tracking_summary
+
+
+def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str = WAYPOINT_TEXT,
+                   progress: bool = True) -> list[np.ndarray]:
+    """For each flag of flags (N, 2) [m], the plan q (T_k, 35) world [m, rad] that
+    `generate(actor, instruction, ..., [flag], seed=seed + k)` starts with: from standing at
+    the origin (its frame 0, the one-frame history), towards the flag."""
+    history = np.asarray(humanoid_q(actor.standing()))[None]
+    return [sample_plan(actor, instruction, history, flag, first_plan_key(seed + k))[0]
+            for k, flag in enumerate(tqdm(flags, desc="plans", disable=not progress))]
+
+
+def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarray,
+                execute_s: float = 2.0, reach_m: float = 0.5, progress: bool = True
+                ) -> list[dict[str, float | bool | None]]:
+    """Each plan followed by the tracker from rest at its frame 0 (one compiled rollout: the
+    plans are padded to the longest by holding their last frame). Per plan: `time_up_s`
+    [s], `fell`, `up_at_execute` (up for min(execute_s, plan) [s]), `execute_error_m`
+    (mean body error [m] over the frames before both execute_s and any fall), `reached`
+    (pelvis within reach_m [m] of the flag before any fall)."""
+    rollout = make_rollout(tracker, None)
+    key = jax.random.PRNGKey(0)  # unused without perturbation
+    longest = max(len(q) for q in plans)
+    rows = []
+    for q, flag in zip(tqdm(plans, desc="tracking", disable=not progress), flags, strict=True):
+        padded = np.concatenate([q, np.repeat(q[-1:], longest - len(q), axis=0)])
+        ref = plan_targets(padded)
+        pos = np.asarray(rollout(jnp.asarray(padded[0], jnp.float32),
+                                 jnp.zeros(q.shape[1] - 1), ref, key))[: len(q) - 1]
+        ref_pos = np.asarray(ref.links.pos[1: len(q)])
+        summary = tracking_summary(pos, ref_pos)
+        # Frame i is the state after i + 1 control steps; a fall at frame i leaves i up.
+        up_frames = round(summary["first_fall_s"] * 30) - 1 if summary["fell"] else len(pos)
+        execute = min(round(execute_s * 30), len(pos))
+        shown = max(min(execute, up_frames), 1)
+        error = np.linalg.norm(pos[:shown] - ref_pos[:shown], axis=-1).mean()
+        pelvis_gap = np.linalg.norm(pos[:up_frames, 0, :2] - flag, axis=-1)
+        rows.append({"time_up_s": time_up({**summary, "seconds": len(pos) / 30.0}),
+                     "fell": summary["fell"],
+                     "up_at_execute": up_frames >= execute, "execute_error_m": float(error),
+                     "reached": bool(up_frames > 0 and pelvis_gap.min() <= reach_m),
+                     "plan_s": (len(q) - 1) / 30.0})
+    return rows
+
+
+def summarise(rows: list[dict[str, float | bool | None]]) -> dict[str, float | int]:
+    """Means and counts over `track_plans` rows."""
+    return {"mean_time_up_s": float(np.mean([r["time_up_s"] for r in rows])),
+            "followed_to_end": int(sum(not r["fell"] for r in rows)),
+            "up_at_execute": int(sum(r["up_at_execute"] for r in rows)),
+            "execute_error_m": float(np.mean([r["execute_error_m"] for r in rows])),
+            "flags_reached": int(sum(r["reached"] for r in rows))}
+
+
+def seam_jump(plans: list[np.ndarray]) -> dict[str, float]:
+    """How abruptly plans leave their start (frame 0, the history's last frame): the median
+    over plans of the mean hinge change [rad] from frame 0 to 1 and over later frame steps,
+    and of the root's speed [m/s] over that first step."""
+    first = [np.abs(q[1, 7:] - q[0, 7:]).mean() for q in plans]
+    later = [np.abs(np.diff(q[1:, 7:], axis=0)).mean() for q in plans]
+    speed = [np.linalg.norm(q[1, :2] - q[0, :2]) * 30.0 for q in plans]
+    return {"first_step_hinge_rad": float(np.median(first)),
+            "later_step_hinge_rad": float(np.median(later)),
+            "first_step_root_m_s": float(np.median(speed))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plans", type=int, default=50, help="flags, one plan each")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="flags and sampling keys (0: bench.actor's)")
+    parser.add_argument("--path-ease", type=int, nargs="+",
+                        default=[ActorConfig().path_ease_frames],
+                        help="ActorConfig.path_ease_frames to plan with [frames]")
+    parser.add_argument("--seam-blend", type=int, nargs="+",
+                        default=[ActorConfig().seam_blend_frames],
+                        help="ActorConfig.seam_blend_frames to plan with [frames]; one set "
+                             "of plans per pair of the two lists")
+    parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    begin = time.perf_counter()
+    trackers = [load_tracker(directory) for directory in args.tracker]
+    flags = waypoint_targets(args.plans, np.random.default_rng(args.seed))
+    planner = Planner.load()
+    plan_sets = {}
+    for ease, blend in itertools.product(args.path_ease, args.seam_blend):
+        name = f"ease {ease}, blend {blend}"
+        config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend)
+        plans = standing_plans(Actor(planner, trackers[0], config), flags, args.seed)
+        lengths = [(len(q) - 1) / 30.0 for q in plans]
+        plan_sets[name] = (plans, {"path_ease_frames": ease, "seam_blend_frames": blend,
+                                   "mean_plan_s": float(np.mean(lengths)), **seam_jump(plans)})
+        about = plan_sets[name][1]
+        print(f"{name}: {len(plans)} plans from standing, "
+              f"{about['mean_plan_s']:.2f} s on average; first step: hinges "
+              f"{about['first_step_hinge_rad']:.3f} rad (later steps "
+              f"{about['later_step_hinge_rad']:.3f}), root {about['first_step_root_m_s']:.2f} "
+              "m/s", flush=True)
+    results = {}
+    for directory, tracker in zip(args.tracker, trackers, strict=True):
+        for name, (plans, _) in plan_sets.items():
+            start = time.perf_counter()
+            rows = track_plans(tracker, plans, flags)
+            s = {**summarise(rows), "seconds": time.perf_counter() - start,
+                 "time_up_s": [r["time_up_s"] for r in rows]}
+            results.setdefault(str(directory), {})[name] = s
+            print(f"{directory}, {name}: up {s['mean_time_up_s']:.2f} s on average, "
+                  f"{s['followed_to_end']} of {len(rows)} followed to the end, "
+                  f"{s['up_at_execute']} up for 2 s (error {s['execute_error_m']:.3f} m), "
+                  f"{s['flags_reached']} flags reached", flush=True)
+    result = {"plans": args.plans, "seed": args.seed, "instruction": WAYPOINT_TEXT,
+              "plan_sets": {name: about for name, (_, about) in plan_sets.items()},
+              "trackers": results, "bench_seconds": time.perf_counter() - begin}
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
