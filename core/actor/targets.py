@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from core.data.motion import Motion
+from core.easing import smoothstep
 from core.planner.features import CanonicalFrame
 from core.rotations import quat_conj, quat_mul, quat_slerp
 from core.skills.observation import LinkState
@@ -82,15 +83,14 @@ def blend_seam(q: np.ndarray, history_frames: int, frames: int) -> np.ndarray:
     out = np.array(q, np.float64)
     j = np.arange(1, min(frames, total - k) + 1)
     rows = k - 1 + j
-    u = j / frames
-    weight = 1.0 - u * u * (3.0 - 2.0 * u)  # 1 at the seam, 0 after `frames`
+    weight = 1.0 - smoothstep(j / frames)  # 1 at the seam, 0 after `frames`
     back = 2.0 * out[k] - out[k + 1]  # the new frames extrapolated to the history's last
     gap = out[k - 1] - back
     out[rows, 7:] += weight[:, None] * gap[7:]
     out[rows, 2] += weight * gap[2]
     turn = quat_mul(out[k - 1, 3:7], quat_conj(out[k, 3:7]))
     identity = np.array([1.0, 0.0, 0.0, 0.0])
-    partial = quat_slerp(np.broadcast_to(identity, (len(j), 4)), np.broadcast_to(turn, (len(j), 4)),
-                         weight)
+    partial = quat_slerp(np.broadcast_to(identity, (len(j), 4)),
+                         np.broadcast_to(turn, (len(j), 4)), weight)
     out[rows, 3:7] = quat_mul(partial, out[rows, 3:7])
     return out.astype(q.dtype)

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from core.checkpoint import load_json, load_tensors
+from core.easing import smoothstep
 from core.planner.features import (
     FEATURE_SIZE,
     FEATURES_VERSION,
@@ -225,25 +226,20 @@ def path_steps(intervals: int, distance: float, start_pace: float, ease: int) ->
     `distance` [m]: from start_pace [m per frame] (the history's) easing to a cruise pace
     over the first `ease` frames and to rest over the last `ease` (smoothstep ramps, each at
     most half the path), the cruise set so that the steps add up to the distance; ease 0:
-    one constant pace. Why: a constant pace from the first planned frame starts a plan from
-    standing at full walking speed in one frame (1.2 m/s, and the body's hinges jump 9x
-    their usual per-frame change there), which no simulated character can follow
-    (docs/tracker.md, session 15)."""
+    one constant pace. Why: a constant pace starts a plan from standing at full walking
+    speed (1.2 m/s) in its first frame. Eased over 15 frames, the committed tracker follows
+    plans from standing closer (0.45 m of error over their first 2 s instead of 0.61 m) but
+    falls as soon, so the actor leaves it off (docs/tracker.md, session 15)."""
     if ease <= 0 or distance <= 0.0:
         return np.full(intervals, distance / intervals)
     t = np.arange(intervals) + 0.5  # the middle of each step [frames]
     ramp = min(float(ease), intervals / 2.0)
-    up, down = _smoothstep(t / ramp), _smoothstep((intervals - t) / ramp)
+    up, down = smoothstep(t / ramp), smoothstep((intervals - t) / ramp)
     fading = (1.0 - up) * down * start_pace  # the history's pace, handing over to the cruise
     shape = up * down
     cruise = max((distance - fading.sum()) / shape.sum(), 0.0)
     steps = fading + cruise * shape
     return steps * (distance / steps.sum())
-
-
-def _smoothstep(u: np.ndarray) -> np.ndarray:
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 def waypoint_pinned_frames(num_frames: int) -> int:
