@@ -54,13 +54,14 @@ def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str 
 
 
 def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarray,
-                execute_s: float = 2.0, reach_m: float = 0.5, progress: bool = True
+                execute_frames: int = ActorConfig.execute_frames,
+                reach_m: float = ActorConfig.waypoint_reach_m, progress: bool = True
                 ) -> list[dict[str, float | bool | None]]:
     """Each plan followed by the tracker from rest at its frame 0 (one compiled rollout: the
     plans are padded to the longest by holding their last frame). Per plan: `time_up_s`
-    [s], `fell`, `up_at_execute` (up for min(execute_s, plan) [s]), `execute_error_m`
-    (mean body error [m] over the frames before both execute_s and any fall), `reached`
-    (pelvis within reach_m [m] of the flag before any fall)."""
+    [s], `fell`, `up_at_execute` (up for min(execute_frames, plan) frames),
+    `execute_error_m` (mean body error [m] over the frames before both execute_frames and
+    any fall), `reached` (pelvis within reach_m [m] of the flag before any fall)."""
     rollout = make_rollout(tracker, None)
     key = jax.random.PRNGKey(0)  # unused without perturbation
     longest = max(len(q) for q in plans)
@@ -74,7 +75,7 @@ def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarr
         summary = tracking_summary(pos, ref_pos)
         # Frame i is the state after i + 1 control steps; a fall at frame i leaves i up.
         up_frames = round(summary["first_fall_s"] * 30) - 1 if summary["fell"] else len(pos)
-        execute = min(round(execute_s * 30), len(pos))
+        execute = min(execute_frames, len(pos))
         shown = max(min(execute, up_frames), 1)
         error = np.linalg.norm(pos[:shown] - ref_pos[:shown], axis=-1).mean()
         pelvis_gap = np.linalg.norm(pos[:up_frames, 0, :2] - flag, axis=-1)

@@ -308,9 +308,9 @@ def inpainting_targets(batch: int, frames: int, num_frames: int | np.ndarray,
                     last_step = raw[row, first - 1, ROOT_XY] - raw[row, first - 2, ROOT_XY]
                     pace = max(float(np.dot(last_step, offset)) / distance, 0.0)
                 steps = path_steps(end - (first - 1), distance, pace, path_ease)
-                fraction = np.cumsum(steps)[:-1] / max(distance, 1e-12)
-                if distance <= 1e-6:
-                    fraction = (np.arange(first, end) - (first - 1)) / (end - (first - 1))
+                # At the target already, every frame of the path is the start.
+                fraction = (np.cumsum(steps)[:-1] / distance if distance > 1e-6
+                            else np.zeros(end - first))
                 known[row, first:end, ROOT_XY] = True
                 raw[row, first:end, ROOT_XY] = start + fraction[:, None] * offset
                 if heading_release > 0 and distance > 1e-3:
