@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
-	train-evaluator bench-tracker bench-planner bench-serving browser clean-venv
+	train-evaluator train-walk-specialist bench-tracker bench-planner bench-serving browser \
+	clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -42,6 +43,19 @@ train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback --feedback-on-current \
 		--pos-weight 0.2 --pose-weight 1.0 --learning-rate 1e-4 --iterations 75 \
 		--run-dir runs/tracker --export checkpoints/tracker
+
+# The walk specialist (checkpoints/walk_specialist/card.md, docs/tracker.md session 16): the
+# walk with pinned stance feet, 1.6 s windows; 150 iterations, then 60 more continued with a
+# learning-rate warm-up. About 40 min on 2 cores.
+WALK_SPECIALIST = --residual-on-feedforward --balance-feedback --feedback-on-current \
+	--pos-weight 0.2 --pose-weight 1 --learning-rate 0.0001 --lead-in 24 --window 48 \
+	--truncate-every 24 --replay-threshold 0.3 --clips walk --pin-feet
+train-walk-specialist: $(INSTALLED)
+	$(PY) -m core.skills.train $(WALK_SPECIALIST) --iterations 150 --run-dir runs/walk_specialist1 \
+		--export runs/walk_specialist1_export
+	$(PY) -m core.skills.train $(WALK_SPECIALIST) --iterations 210 --warmup 20 \
+		--init-from runs/walk_specialist1_export --run-dir runs/walk_specialist2 \
+		--export checkpoints/walk_specialist
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

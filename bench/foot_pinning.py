@@ -5,8 +5,9 @@
 For one clip: how fast each ankle slides while planted, as captured and after
 `core.data.foot_contact.pin_feet`, and how far the leg hinges had to move; then each tracker
 follows the clip both ways from the same starts (the first exact, the others with 0.01 rad of
-joint noise, as `bench.tracker --starts`), 10 s, and the first falls are compared. Prints a
-table; with --json the last line is one JSON object. Results: docs/tracker.md, session 12.
+joint noise, as `bench.tracker --starts`), 10 s, and the first falls (and the body error
+of the runs that stayed up) are compared. Prints a table; with --json the last line is one
+JSON object. Results: docs/tracker.md, sessions 12 and 16.
 """
 
 from __future__ import annotations
@@ -68,10 +69,14 @@ def main() -> None:
                                   joint_noise=0.0 if k == 0 else START_NOISE,
                                   transform=transform) for k in range(args.starts)]
             falls = [time_up(r) for r in runs]
+            up_errors = [r["mean_error_m"] for r in runs if not r["fell"]]
             rows[label] = {"first_falls_s": falls, "mean_first_fall_s": float(np.mean(falls)),
-                           "stayed_up": int(sum(not r["fell"] for r in runs))}
+                           "stayed_up": len(up_errors),
+                           # the issue's tracking target, on the runs that stayed up 10 s
+                           "mean_error_up_m": float(np.mean(up_errors)) if up_errors else None}
+            error = f", {np.mean(up_errors):.3f} m mean error while up" if up_errors else ""
             print(f"{directory} {label:8s} first falls {np.round(falls, 2).tolist()} s, mean "
-                  f"{np.mean(falls):.2f} s, {rows[label]['stayed_up']} of {args.starts} up",
+                  f"{np.mean(falls):.2f} s, {len(up_errors)} of {args.starts} up{error}",
                   flush=True)
         trackers[str(directory)] = rows
     result = {"clip": args.clip, "starts": args.starts, "sliding": sliding,

@@ -164,6 +164,30 @@ def test_optimising_on_a_fixed_window_lowers_the_loss(rollout_setup):
     assert losses[-1] < 0.9 * losses[0]
 
 
+def test_warmup_ramps_the_step_size_from_zero():
+    """With fresh moments Adam's first step moves every weight by about the full rate; the
+    warm-up makes it zero and reaches the full rate after `warmup` iterations."""
+    params = {"w": jnp.zeros(3)}
+    grads = {"w": jnp.array([1e-3, -2.0, 5.0])}
+
+    def step_sizes(config: TrainConfig) -> list[float]:
+        optimizer = make_optimizer(config)
+        opt_state, sizes = optimizer.init(params), []
+        for _ in range(6):
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            sizes.append(np.abs(np.asarray(updates["w"])))
+        return sizes
+
+    plain = step_sizes(replace(TrainConfig(), learning_rate=1e-2))
+    # Adam without warm-up: the first step is the full rate on every weight, tiny gradient
+    # or not.
+    np.testing.assert_allclose(plain[0], 1e-2, rtol=1e-3)
+    warm = step_sizes(replace(TrainConfig(), learning_rate=1e-2, warmup=4))
+    np.testing.assert_allclose(warm[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(warm[2], 0.5e-2, rtol=1e-3)
+    np.testing.assert_allclose(warm[4], plain[4], rtol=1e-6)
+
+
 def test_lead_in_starts_the_window_at_the_frame_it_reached(library):
     bank = build_bank(library, loop_seconds=3.0, names=("walk",))
     sys = load_system(FAST_SIM)

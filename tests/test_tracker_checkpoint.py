@@ -1,5 +1,6 @@
-"""The committed tracker (checkpoints/tracker) keeps the simulated character on the walk
-clip for 2 s: mean body-position error under 8 cm, no fall."""
+"""The committed trackers: checkpoints/tracker is to keep the simulated character on the walk
+clip for 2 s (mean body-position error under 8 cm, no fall; not yet), the walk specialist
+keeps it on the walk with planted feet for 10 s."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from core.data.foot_contact import pin_feet
 from core.data.library import MotionLibrary
 from core.sim.falls import has_fallen
 from core.skills.checkpoint import load_tracker
@@ -29,3 +31,17 @@ def test_committed_tracker_follows_two_seconds_of_walking(checkpoints: Path,
     assert np.all(np.isfinite(pos))
     assert not np.any(np.asarray(has_fallen(pos, ref)))
     assert error.mean() < 0.08, error.mean()
+
+
+def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,
+                                                           library: MotionLibrary):
+    """checkpoints/walk_specialist (session 16) keeps the character up for the whole 10 s of
+    the walk with its stance feet pinned, from the clip's first frame."""
+    tracker = load_tracker(checkpoints / "walk_specialist")
+    (q, qd, target), _ = reference(library, "walk", 301, pin_feet)
+    pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
+    ref = np.asarray(target.links.pos[1:])
+    error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (300,) mean over links
+    assert np.all(np.isfinite(pos))
+    assert not np.any(np.asarray(has_fallen(pos, ref)))
+    assert error.mean() < 0.1, error.mean()

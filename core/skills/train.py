@@ -56,6 +56,11 @@ class TrainConfig:
     window: int = 24  # control steps per rollout window (0.8 s at 30 Hz)
     truncate_every: int = 8  # cut the gradient through the sim state this often [steps]
     learning_rate: float = 3e-4  # Adam (paper: 3e-4)
+    # Iterations over which the learning rate ramps up from 0 (0 = none). A run continued
+    # --init-from a checkpoint starts with fresh Adam moments, whose first steps move every
+    # weight by about the full rate; on the walk specialist that undid the run it continued
+    # (docs/tracker.md, session 16).
+    warmup: int = 0
     grad_clip: float = 0.4  # global-norm clipping per window (public code: 0.4, per batch)
     replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
     # Up to this many control steps (uniform per window) of the policy's own tracking, with
@@ -252,8 +257,11 @@ def init_params(skill: SkillConfig, seed: int) -> Any:
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam; the gradient clipping happens per rollout window, before averaging (`train`)."""
-    return optax.adam(config.learning_rate)
+    """Adam, after a linear warm-up of `config.warmup` iterations; the gradient clipping
+    happens per rollout window, before averaging (`train`)."""
+    if config.warmup <= 0:
+        return optax.adam(config.learning_rate)
+    return optax.adam(optax.linear_schedule(0.0, config.learning_rate, config.warmup))
 
 
 def save_run(run_dir: Path, state: TrainState, configs: dict[str, Any]) -> None:
@@ -389,6 +397,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=int, default=TrainConfig.window)
     parser.add_argument("--truncate-every", type=int, default=TrainConfig.truncate_every)
     parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    parser.add_argument("--warmup", type=int, default=TrainConfig.warmup,
+                        help="iterations of linear learning-rate warm-up (for --init-from)")
     parser.add_argument("--balance-weight", type=float, default=TrainConfig.balance_weight)
     parser.add_argument("--pos-weight", type=float, default=TrainConfig.pos_weight,
                         help="weight of the world-frame body position term")
@@ -433,7 +443,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
-                     learning_rate=args.learning_rate, balance_weight=args.balance_weight,
+                     learning_rate=args.learning_rate, warmup=args.warmup,
+                     balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
                      clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
