@@ -1,6 +1,7 @@
 """Trackers on the planner's first plans from standing: `python -m bench.tracker_plans`
 
-    .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...] [--json]
+    .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...]
+        [--pin-feet] [--json]
 
 In the waypoint task (`bench.actor`) every episode and every reset starts the character
 standing, and the planner's plan starts a gait from there. The task's falls come about every
@@ -16,8 +17,10 @@ Per tracker: mean time up (the first fall against the plan, `core.sim.falls`, or
 length), plans followed to the end without a fall, plans up for their first 2 s (what a
 session executes of a plan before the next one takes over, `ActorConfig.execute_frames`),
 the mean body-position error over those first 2 s (frames before a fall), and flags reached
-(the pelvis within 0.5 m of it on the ground before any fall). Prints a table; with --json
-the last line is one JSON object.
+(the pelvis within 0.5 m of it on the ground before any fall). Per plan set, how fast the
+plans' planted ankles slide (the captured clips slide theirs, docs/tracker.md session 12);
+`--pin-feet` adds each set with its stance feet pinned (`core.data.foot_contact.pin_feet`).
+Prints a table; with --json the last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ from tqdm import tqdm
 from core.actor.actor import Actor, ActorConfig
 from core.actor.session import first_plan_key, sample_plan
 from core.actor.targets import plan_targets
+from core.data.foot_contact import FEET, horizontal_speed, leg_of, pin_feet, stance_phases
+from core.data.motion import Motion
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.sim.simulator import humanoid_q
@@ -108,6 +113,34 @@ def seam_jump(plans: list[np.ndarray]) -> dict[str, float]:
             "first_step_root_m_s": float(np.median(speed))}
 
 
+def planted_sliding(plans: list[np.ndarray]) -> dict[str, float]:
+    """Per foot, the median horizontal ankle speed [m/s] over the plans' stance frames
+    (`core.data.foot_contact.stance_phases`, pooled over plans; NaN without any)."""
+    motions = [Motion("plan", np.asarray(q, np.float64)) for q in plans]
+    out = {}
+    for name in FEET:
+        foot, _ = leg_of(name)
+        speeds = []
+        for motion in motions:
+            speed = horizontal_speed(motion.link_pos[:, foot], motion.fps)
+            speeds += [speed[s:e] for s, e in stance_phases(motion.link_pos[:, foot, 2], speed)]
+        out[f"{name}_planted_m_s"] = float(np.median(np.concatenate(speeds))) if speeds else np.nan
+    return out
+
+
+def with_pinned_feet(plans: list[np.ndarray], progress: bool = True) -> list[np.ndarray]:
+    """The plans with every stance foot's ankle held in place (legs re-solved by IK). Each
+    is pinned padded to the longest by holding its last frame (one compiled solve for all
+    lengths; the held frames only lengthen a stance the plan ends in) and cut back."""
+    longest = max(len(q) for q in plans)
+    out = []
+    for q in tqdm(plans, desc="pinning feet", disable=not progress):
+        padded = np.concatenate([q, np.repeat(q[-1:], longest - len(q), axis=0)])
+        pinned = pin_feet(Motion("plan", np.asarray(padded, np.float64))).q[: len(q)]
+        out.append(np.asarray(pinned, q.dtype))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plans", type=int, default=50, help="flags, one plan each")
@@ -121,6 +154,8 @@ def main() -> None:
                         help="ActorConfig.seam_blend_frames to plan with [frames]; one set "
                              "of plans per pair of the two lists")
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="also track every plan set with its stance feet pinned")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     begin = time.perf_counter()
@@ -131,16 +166,23 @@ def main() -> None:
     for ease, blend in itertools.product(args.path_ease, args.seam_blend):
         name = f"ease {ease}, blend {blend}"
         config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend)
-        plans = standing_plans(Actor(planner, trackers[0], config), flags, args.seed)
-        lengths = [(len(q) - 1) / 30.0 for q in plans]
-        plan_sets[name] = (plans, {"path_ease_frames": ease, "seam_blend_frames": blend,
-                                   "mean_plan_s": float(np.mean(lengths)), **seam_jump(plans)})
-        about = plan_sets[name][1]
-        print(f"{name}: {len(plans)} plans from standing, "
-              f"{about['mean_plan_s']:.2f} s on average; first step: hinges "
-              f"{about['first_step_hinge_rad']:.3f} rad (later steps "
-              f"{about['later_step_hinge_rad']:.3f}), root {about['first_step_root_m_s']:.2f} "
-              "m/s", flush=True)
+        sampled = standing_plans(Actor(planner, trackers[0], config), flags, args.seed)
+        variants = [(name, sampled)]
+        if args.pin_feet:
+            variants.append((f"{name}, pinned feet", with_pinned_feet(sampled)))
+        for label, plans in variants:
+            lengths = [(len(q) - 1) / 30.0 for q in plans]
+            about = {"path_ease_frames": ease, "seam_blend_frames": blend,
+                     "pinned_feet": plans is not sampled, "mean_plan_s": float(np.mean(lengths)),
+                     **seam_jump(plans), **planted_sliding(plans)}
+            plan_sets[label] = (plans, about)
+            print(f"{label}: {len(plans)} plans from standing, "
+                  f"{about['mean_plan_s']:.2f} s on average; first step: hinges "
+                  f"{about['first_step_hinge_rad']:.3f} rad (later steps "
+                  f"{about['later_step_hinge_rad']:.3f}), root "
+                  f"{about['first_step_root_m_s']:.2f} m/s; planted ankles slide "
+                  f"{about['right_foot_planted_m_s']:.3f} (right), "
+                  f"{about['left_foot_planted_m_s']:.3f} (left) m/s", flush=True)
     results = {}
     for directory, tracker in zip(args.tracker, trackers, strict=True):
         for name, (plans, _) in plan_sets.items():

@@ -10,12 +10,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bench.tracker_plans import standing_plans, summarise, track_plans
+from bench.tracker_plans import (
+    planted_sliding,
+    standing_plans,
+    summarise,
+    track_plans,
+    with_pinned_feet,
+)
 from core.actor.actor import Actor, ActorConfig
 from core.actor.collect_plans import collect_plans, save_plans
 from core.actor.offline import generate
 from core.actor.session import Session
 from core.actor.targets import blend_seam, plan_targets, waypoint_request
+from core.data.library import MotionLibrary
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.rotations import heading_angle, yaw_quat
@@ -284,3 +291,19 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     summary = summarise(rows)
     assert summary["followed_to_end"] == 2 + (not walk["fell"])
     assert summary["flags_reached"] == 1 + walk["reached"]
+
+
+def test_plan_bench_measures_and_pins_the_plans_sliding_feet(library: MotionLibrary):
+    """bench.tracker_plans --pin-feet: two walk pieces of different lengths as plans. Their
+    right stance ankle slides (the capture's, docs/tracker.md session 12); pinned, it holds,
+    each plan keeps its length and dtype, and only the leg hinges change."""
+    walk = library.motion("walk", 3.0).q.astype(np.float32)
+    plans = [walk[:90], walk[:60]]
+    assert planted_sliding(plans)["right_foot_planted_m_s"] > 0.03
+    pinned = with_pinned_feet(plans, progress=False)
+    assert [len(q) for q in pinned] == [90, 60] and all(q.dtype == np.float32 for q in pinned)
+    sliding = planted_sliding(pinned)
+    assert sliding["right_foot_planted_m_s"] < 0.01 and sliding["left_foot_planted_m_s"] < 0.01
+    for before, after in zip(plans, pinned, strict=True):
+        np.testing.assert_array_equal(after[:, :7], before[:, :7])  # root untouched
+        assert np.abs(after - before).max() > 0.01  # the legs did move
