@@ -4,6 +4,7 @@ keeps it on the walk with planted feet for 10 s."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -12,6 +13,7 @@ import pytest
 
 from core.data.foot_contact import pin_feet
 from core.data.library import MotionLibrary
+from core.data.motion import Motion
 from core.sim.falls import has_fallen
 from core.skills.checkpoint import load_tracker
 from core.skills.evaluate import make_rollout, reference
@@ -19,29 +21,29 @@ from core.skills.evaluate import make_rollout, reference
 FRAMES = 61  # 2 s at 30 fps after the first frame
 
 
+def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_error_m: float,
+                 transform: Callable[[Motion], Motion] | None = None) -> None:
+    """The tracker in `directory` follows `frames` frames of the walk (edited by `transform`)
+    from its first frame: finite, no fall, mean body-position error under the bound [m]."""
+    tracker = load_tracker(directory)
+    (q, qd, target), _ = reference(library, "walk", frames, transform)
+    pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
+    ref = np.asarray(target.links.pos[1:])
+    error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (frames - 1,) mean over links
+    assert np.all(np.isfinite(pos))
+    assert not np.any(np.asarray(has_fallen(pos, ref)))
+    assert error.mean() < max_mean_error_m, error.mean()
+
+
 @pytest.mark.xfail(strict=True, reason="the committed tracker is under-trained (issue 3 open): "
                    "it falls within 2 s of walking; strict, so this fails once it passes")
 def test_committed_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                           library: MotionLibrary):
-    tracker = load_tracker(checkpoints / "tracker")
-    (q, qd, target), _ = reference(library, "walk", FRAMES)
-    pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
-    ref = np.asarray(target.links.pos[1:])
-    error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (60,) mean over links
-    assert np.all(np.isfinite(pos))
-    assert not np.any(np.asarray(has_fallen(pos, ref)))
-    assert error.mean() < 0.08, error.mean()
+    assert_walks(checkpoints / "tracker", library, FRAMES, 0.08)
 
 
 def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,
                                                            library: MotionLibrary):
     """checkpoints/walk_specialist (session 16) keeps the character up for the whole 10 s of
     the walk with its stance feet pinned, from the clip's first frame."""
-    tracker = load_tracker(checkpoints / "walk_specialist")
-    (q, qd, target), _ = reference(library, "walk", 301, pin_feet)
-    pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
-    ref = np.asarray(target.links.pos[1:])
-    error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (300,) mean over links
-    assert np.all(np.isfinite(pos))
-    assert not np.any(np.asarray(has_fallen(pos, ref)))
-    assert error.mean() < 0.1, error.mean()
+    assert_walks(checkpoints / "walk_specialist", library, 301, 0.1, pin_feet)
