@@ -58,6 +58,11 @@ def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str 
             for k, flag in enumerate(tqdm(flags, desc="plans", disable=not progress))]
 
 
+def hold_last(q: np.ndarray, frames: int) -> np.ndarray:
+    """The plan q (T, 35) lengthened to `frames` by holding its last frame."""
+    return np.concatenate([q, np.repeat(q[-1:], frames - len(q), axis=0)])
+
+
 def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarray,
                 execute_frames: int = ActorConfig.execute_frames,
                 reach_m: float = ActorConfig.waypoint_reach_m, progress: bool = True
@@ -72,7 +77,7 @@ def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarr
     longest = max(len(q) for q in plans)
     rows = []
     for q, flag in zip(tqdm(plans, desc="tracking", disable=not progress), flags, strict=True):
-        padded = np.concatenate([q, np.repeat(q[-1:], longest - len(q), axis=0)])
+        padded = hold_last(q, longest)
         ref = plan_targets(padded)
         pos = np.asarray(rollout(jnp.asarray(padded[0], jnp.float32),
                                  jnp.zeros(q.shape[1] - 1), ref, key))[: len(q) - 1]
@@ -135,7 +140,7 @@ def with_pinned_feet(plans: list[np.ndarray], progress: bool = True) -> list[np.
     longest = max(len(q) for q in plans)
     out = []
     for q in tqdm(plans, desc="pinning feet", disable=not progress):
-        padded = np.concatenate([q, np.repeat(q[-1:], longest - len(q), axis=0)])
+        padded = hold_last(q, longest)
         pinned = pin_feet(Motion("plan", np.asarray(padded, np.float64))).q[: len(q)]
         out.append(np.asarray(pinned, q.dtype))
     return out
