@@ -1,7 +1,7 @@
 """Trackers on the planner's first plans from standing: `python -m bench.tracker_plans`
 
     .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...]
-        [--pin-feet] [--json]
+        [--seam-blend N ...] [--path-ease N ...] [--start-ramp N ...] [--pin-feet] [--json]
 
 In the waypoint task (`bench.actor`) every episode and every reset starts the character
 standing, and the planner's plan starts a gait from there. The task's falls come about every
@@ -157,7 +157,10 @@ def main() -> None:
     parser.add_argument("--seam-blend", type=int, nargs="+",
                         default=[ActorConfig().seam_blend_frames],
                         help="ActorConfig.seam_blend_frames to plan with [frames]; one set "
-                             "of plans per pair of the two lists")
+                             "of plans per combination of the three lists")
+    parser.add_argument("--start-ramp", type=int, nargs="+",
+                        default=[ActorConfig().start_ramp_frames],
+                        help="ActorConfig.start_ramp_frames to plan with [frames]")
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
     parser.add_argument("--pin-feet", action="store_true",
                         help="also track every plan set with its stance feet pinned")
@@ -168,9 +171,10 @@ def main() -> None:
     flags = waypoint_targets(args.plans, np.random.default_rng(args.seed))
     planner = Planner.load()
     plan_sets = {}
-    for ease, blend in itertools.product(args.path_ease, args.seam_blend):
-        name = f"ease {ease}, blend {blend}"
-        config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend)
+    for ease, blend, ramp in itertools.product(args.path_ease, args.seam_blend, args.start_ramp):
+        name = f"ease {ease}, blend {blend}, ramp {ramp}"
+        config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend,
+                             start_ramp_frames=ramp)
         sampled = standing_plans(Actor(planner, trackers[0], config), flags, args.seed)
         variants = [(name, sampled)]
         if args.pin_feet:
@@ -178,6 +182,7 @@ def main() -> None:
         for label, plans in variants:
             lengths = [(len(q) - 1) / 30.0 for q in plans]
             about = {"path_ease_frames": ease, "seam_blend_frames": blend,
+                     "start_ramp_frames": ramp,
                      "pinned_feet": plans is not sampled, "mean_plan_s": float(np.mean(lengths)),
                      **seam_jump(plans), **planted_sliding(plans)}
             plan_sets[label] = (plans, about)

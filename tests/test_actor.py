@@ -21,7 +21,13 @@ from core.actor.actor import Actor, ActorConfig
 from core.actor.collect_plans import collect_plans, save_plans
 from core.actor.offline import generate
 from core.actor.session import Session
-from core.actor.targets import blend_seam, plan_targets, waypoint_request
+from core.actor.targets import (
+    blend_seam,
+    history_pace,
+    plan_targets,
+    ramp_clock,
+    waypoint_request,
+)
 from core.data.library import MotionLibrary
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
@@ -100,6 +106,34 @@ def test_a_blended_seam_eases_the_plan_out_of_its_history():
     assert np.all(np.abs(np.diff(blended[2:20, 2])) < 0.006)
     np.testing.assert_allclose(np.linalg.norm(blended[:, 3:7], axis=1), 1.0)
     np.testing.assert_array_equal(blend_seam(plan, 3, 0), plan)
+
+
+def test_a_ramped_clock_starts_the_plan_at_the_historys_pace():
+    """ramp_clock: a plan walking off at 1.2 m/s from a standing history starts at rest
+    and reaches its own pace after the ramp; same path, same end, history kept."""
+    history = np.stack([_standing_q(0.0, 0.0, 0.0)] * 2)
+    new = np.stack([_standing_q(0.04 * t, 0.0, 0.3) for t in range(1, 61)])
+    new[:, 7:] = 0.01 * np.arange(60)[:, None]
+    plan = np.concatenate([history, new])
+    assert history_pace(history) == 0.0 and history_pace(history[:1]) == 0.0
+    assert history_pace(plan[1:12]) == pytest.approx(1.2)  # 0.4 m in 10 steps
+    ramped = ramp_clock(plan, 2, 30, start_pace_m_s=0.0)
+    np.testing.assert_array_equal(ramped[:2], plan[:2])  # the history is kept
+    np.testing.assert_allclose(ramped[-1], plan[-1], atol=1e-12)  # and the plan's end
+    speed = np.linalg.norm(np.diff(ramped[1:, :2], axis=0), axis=1) * 30.0
+    assert speed[0] < 0.05  # from rest, where the plan's first step is at 1.2 m/s
+    assert np.all(np.diff(speed[:30]) > -1e-9)  # speeding up over the ramp
+    np.testing.assert_allclose(speed[31:-1], 1.2, atol=1e-9)  # then the plan's own pace
+    assert len(ramped) == len(plan) + 15  # a smoothstep ramp loses half its frames
+    np.testing.assert_allclose(ramped[:, 1], 0.0)  # along the plan's path
+    np.testing.assert_allclose(np.linalg.norm(ramped[:, 3:7], axis=1), 1.0)
+    hinge = np.interp(ramped[2:, 0], plan[1:, 0], plan[1:, 7])  # the pose goes with the path
+    np.testing.assert_allclose(ramped[2:, 7], hinge, atol=1e-9)
+    # At the plan's own pace, without a ramp, or for a plan that stays put: the plan.
+    np.testing.assert_allclose(ramp_clock(plan, 2, 30, start_pace_m_s=1.2), plan, atol=1e-12)
+    np.testing.assert_array_equal(ramp_clock(plan, 2, 0, start_pace_m_s=0.0), plan)
+    still = np.stack([_standing_q(0.0, 0.0, 0.0)] * 20)
+    np.testing.assert_array_equal(ramp_clock(still, 2, 30, start_pace_m_s=0.0), still)
 
 
 def test_generate_is_continuous_across_replans(actor: Actor):

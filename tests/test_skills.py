@@ -14,7 +14,7 @@ import pytest
 from core.checkpoint import load_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
-from core.sim.simulator import SimConfig, humanoid_q, init, load_system
+from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.checkpoint import export_checkpoint
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
@@ -33,6 +33,7 @@ from core.skills.train import (
     make_optimizer,
     make_rollout_loss,
     pose_error,
+    slow_start,
     train,
 )
 from core.skills.warm_start import warm_start
@@ -205,6 +206,33 @@ def test_lead_in_starts_the_window_at_the_frame_it_reached(library):
         np.testing.assert_allclose(np.asarray(humanoid_q(state)),
                                    np.asarray(bank.q[start + steps]), atol=1e-6)
     assert len(drawn) > 2 and min(drawn) >= 0 and max(drawn) <= 5
+
+
+def test_slow_start_scales_every_velocity_of_its_share_of_windows(library):
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    sys = load_system(FAST_SIM)
+    state = init(FAST_SIM, sys, bank.q[10], bank.qd[10])
+    qd = np.asarray(humanoid_qd(state))
+    config = replace(TrainConfig(), slow_start_share=0.5)
+    run = jax.jit(lambda key: slow_start(config, FAST_SIM, sys, state, key))
+    scales = []
+    for seed in range(40):
+        slowed = run(jax.random.PRNGKey(seed))
+        np.testing.assert_allclose(np.asarray(humanoid_q(slowed)), np.asarray(bank.q[10]),
+                                   atol=1e-6)  # the pose is kept
+        scale = float(np.dot(np.asarray(humanoid_qd(slowed)), qd) / np.dot(qd, qd))
+        # One factor for the root and every joint alike.
+        np.testing.assert_allclose(np.asarray(humanoid_qd(slowed)), scale * qd, atol=1e-5)
+        scales.append(scale)
+    scales = np.array(scales)
+    kept = np.isclose(scales, 1.0, atol=1e-6)
+    assert 10 <= kept.sum() <= 30  # about half the windows
+    assert np.all((scales[~kept] >= 0.0) & (scales[~kept] < 1.0))
+    assert scales[~kept].min() < 0.3 and scales[~kept].max() > 0.7  # spread over [0, 1)
+    off = replace(TrainConfig(), slow_start_share=0.0)
+    np.testing.assert_allclose(
+        np.asarray(humanoid_qd(slow_start(off, FAST_SIM, sys, state, jax.random.PRNGKey(0)))),
+        qd, atol=1e-6)
 
 
 def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, rollout_setup):

@@ -58,3 +58,24 @@ def test_the_bench_refuses_clips_the_library_does_not_have(monkeypatch, capsys):
         bench_tracker.main()
     assert exit_info.value.code == 2
     assert "unknown clips: ['moonwalk']" in capsys.readouterr().err
+
+
+def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
+        library: MotionLibrary, checkpoints: Path):
+    from bench.slow_starts import phase_starts, track_slowed
+
+    cycle = library.motion("walk").num_frames
+    clip = library.motion("walk", 3.0)
+    segments = phase_starts(clip, cycle, 4, 31)
+    for k, (q, qd) in enumerate(segments):
+        start = k * cycle // 4
+        np.testing.assert_array_equal(q, clip.q[start: start + 31])
+        np.testing.assert_array_equal(qd, clip.qd[start])
+    with pytest.raises(ValueError, match="fewer than"):
+        phase_starts(clip, cycle, 4, clip.num_frames)
+    # At rest under a walking reference the body lags from the first step: the error over
+    # the first second is several times that of the start on the clip's own velocities.
+    tracker = load_tracker(checkpoints / "walk_specialist")
+    (own,), (rest,) = (track_slowed(tracker, segments[:1], speed) for speed in (1.0, 0.0))
+    assert own["time_up_s"] == pytest.approx(1.0)  # 30 steps, no fall
+    assert rest["first_second_error_m"] > 3 * own["first_second_error_m"]

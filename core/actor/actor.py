@@ -67,6 +67,12 @@ class ActorConfig:
     # (45, 60: 1.40, 1.34 s), and falls 257 instead of 305 times in bench.actor
     # (docs/tracker.md, session 15).
     seam_blend_frames: int = 30
+    # Frames over which a plan's clock speeds up from the history's pace to its own
+    # (core.actor.targets.ramp_clock; 0: the plan as sampled). A plan from standing walks
+    # off at full pace at once, which every tracker falls from about 1.3 s in. Off: over
+    # 60 frames the committed tracker falls 207 instead of 257 times in bench.actor but
+    # reaches 10 flags instead of 16 (docs/tracker.md, session 17).
+    start_ramp_frames: int = 0
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset

@@ -40,7 +40,14 @@ import jax
 import numpy as np
 
 from core.actor.actor import Actor
-from core.actor.targets import blend_seam, frame_at, plan_targets, waypoint_request
+from core.actor.targets import (
+    blend_seam,
+    frame_at,
+    history_pace,
+    plan_targets,
+    ramp_clock,
+    waypoint_request,
+)
 from core.rotations import heading_angle
 from core.sim.falls import has_fallen
 from core.sim.simulator import humanoid_q, link_frames
@@ -82,7 +89,8 @@ def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The plan a session samples: history (k, 35) world [m, rad] inpainted, towards the
     flag flag_xy (2,) world [m] if any (`waypoint_request` sizes it), else `plan_frames`,
-    its first new frames eased out of the history (`blend_seam`).
+    its first new frames eased out of the history (`blend_seam`) and its clock started at
+    the history's pace (`ramp_clock`).
     Returns (q (T, 35) world, frames [0, k) the history; the inpainted waypoint (2,) world
     [m], None without a flag)."""
     c = actor.config
@@ -96,7 +104,9 @@ def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
                               path_ease=c.path_ease_frames)
     waypoint_world = None if waypoint is None else np.asarray(
         plan.frame.xy_to_world(np.asarray(waypoint, np.float64)))
-    return blend_seam(plan.in_world(), len(history), c.seam_blend_frames), waypoint_world
+    blended = blend_seam(plan.in_world(), len(history), c.seam_blend_frames)
+    return (ramp_clock(blended, len(history), c.start_ramp_frames, history_pace(history)),
+            waypoint_world)
 
 
 def first_plan_key(seed: int) -> jax.Array:

@@ -94,3 +94,49 @@ def blend_seam(q: np.ndarray, history_frames: int, frames: int) -> np.ndarray:
                          np.broadcast_to(turn, (len(j), 4)), weight)
     out[rows, 3:7] = quat_mul(partial, out[rows, 3:7])
     return out.astype(q.dtype)
+
+
+def history_pace(history: np.ndarray) -> float:
+    """[m/s] the pelvis's mean ground speed over history (k, 35) world, first frame to last
+    (over a whole history, not its last step: the pelvis sways within a stride); 0 for a
+    one-frame history (a reset: the character stands at rest)."""
+    if len(history) < 2:
+        return 0.0
+    return float(np.linalg.norm(history[-1, :2] - history[0, :2]) * 30.0 / (len(history) - 1))
+
+
+def ramp_clock(q: np.ndarray, history_frames: int, frames: int, start_pace_m_s: float
+               ) -> np.ndarray:
+    """The plan q (T, 35) world with its new frames re-timed to start at the history's pace.
+
+    A plan from standing walks off at full pace from its first frame, and every tracker,
+    started at rest under a reference already walking, falls about 1.2 s in, on the clips as
+    on the plans (docs/tracker.md, session 17). Here the plan's clock runs at rate r0 (the
+    history's pace over the plan's own over its first `frames` new frames, at most 1) at the
+    seam and speeds up to 1 with a smoothstep over `frames`: the same motion, slowed at its
+    start, so the body accelerates with it. Frames are interpolated (root and hinges
+    linearly, the pelvis rotation by slerp); the plan gets longer by up to frames / 2; the
+    history frames are untouched. frames <= 0, or a plan that does not move, returns q.
+    """
+    k, total = history_frames, len(q)
+    new = total - k
+    if frames <= 0 or new < 2:
+        return q
+    span = q[k - 1: k + min(frames, new)]
+    plan_pace = np.linalg.norm(np.diff(span[:, :2], axis=0), axis=-1).mean() * 30.0
+    if plan_pace < 1e-3:
+        return q
+    start_rate = min(start_pace_m_s / plan_pace, 1.0)
+    # Clock of output step j (j = 1, 2, ...): trapezoid over the rate, in plan frames after
+    # the history's last (plan frame k - 1 is clock 0).
+    clock, j = [0.0], 0
+    while clock[-1] < new:
+        j += 1
+        rates = start_rate + (1.0 - start_rate) * smoothstep(np.array([j - 1, j]) / frames)
+        clock.append(clock[-1] + rates.mean())
+    at = np.minimum(np.array(clock[1:]), new) + (k - 1)  # fractional plan frames
+    low = np.minimum(np.floor(at).astype(int), total - 2)
+    frac = at - low
+    out = (1.0 - frac[:, None]) * q[low] + frac[:, None] * q[low + 1]
+    out[:, 3:7] = quat_slerp(q[low, 3:7], q[low + 1, 3:7], frac)
+    return np.concatenate([q[:k], out]).astype(q.dtype)

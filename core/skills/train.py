@@ -33,7 +33,7 @@ from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD
-from core.sim.simulator import SimConfig, init, load_system
+from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
 from core.skills.references import (
@@ -69,6 +69,13 @@ class TrainConfig:
     lead_in: int = 0
     init_angle_noise: float = 0.02  # [rad] std of the initial joint-angle noise
     init_rate_noise: float = 0.1  # [rad/s] std of the initial joint-rate noise
+    # Fraction of windows that start slowed: every velocity of the state a window starts
+    # from (after the lead-in) scaled by a factor uniform in [0, 1). In the product each plan
+    # after a reset starts the character at rest under a reference already walking; a
+    # tracker that only ever started on the reference's own velocities falls about 1.3 s
+    # into such a plan, and into the walk itself started at rest (docs/tracker.md,
+    # session 17). 0 = off.
+    slow_start_share: float = 0.0
     loop_seconds: float = 10.0  # looping clips are extended to this for sampling
     # Library clips the windows are drawn from; empty = every clip, mirrored included. One
     # clip makes a specialist, DiffMimic's setting (one policy per motion).
@@ -190,6 +197,16 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
     return lead_in
 
 
+def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
+               key: jax.Array) -> Any:
+    """With probability `config.slow_start_share`, the state with all its velocities (root
+    and joints, qd (34,)) scaled by a factor uniform in [0, 1); otherwise the state."""
+    pick_key, scale_key = jax.random.split(key)
+    slowed = jax.random.uniform(pick_key) < config.slow_start_share
+    scale = jnp.where(slowed, jax.random.uniform(scale_key), 1.0)
+    return init(sim_config, sys, humanoid_q(state), humanoid_qd(state) * scale)
+
+
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
                       model: SkillCVAE, bank: ReferenceBank, norm: Normalizer):
     """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
@@ -207,6 +224,9 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         if config.lead_in > 0:
             state, steps = lead_in(params, lead_key, start, state)
             start = start + steps
+        if config.slow_start_share > 0.0:
+            key, slow_key = jax.random.split(key)
+            state = slow_start(config, sim_config, sys, state, slow_key)
         q, qd, ref = bank.window(start, config.window + 1)
         targets = reference_target(ref, q, qd)
 
@@ -410,6 +430,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lead-in", type=int, default=TrainConfig.lead_in,
                         help="up to this many steps of the policy's own tracking (no "
                              "gradient) before each window")
+    parser.add_argument("--slow-start-share", type=float, default=TrainConfig.slow_start_share,
+                        help="fraction of windows started with their velocities scaled by a "
+                             "factor uniform in [0, 1)")
     parser.add_argument("--clips", nargs="+", default=[],
                         help="train on these library clips only (default: all of them)")
     parser.add_argument("--pin-feet", action="store_true",
@@ -447,6 +470,7 @@ def main(argv: list[str] | None = None) -> None:
                      balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
+                     slow_start_share=args.slow_start_share,
                      clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
                      plan_share=args.plan_share)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,

@@ -1,0 +1,116 @@
+"""Trackers started slower than their reference: `python -m bench.slow_starts`
+
+    .venv/bin/python -m bench.slow_starts [--clip walk] [--pin-feet] [--phases 8]
+        [--seconds 5] [--speeds 1 0.5 0] [--tracker DIR ...] [--json]
+
+In the product every plan after a reset starts the character at rest while the plan walks
+off at full pace (`bench.tracker_plans`); every tracker so far falls about 1.3 s into such a
+plan. This bench asks the same of the clips themselves, with the planner out of the way: the
+clip (looped, optionally with pinned stance feet) is started at `--phases` evenly spaced
+phases of its first cycle, in the clip's own pose but with every velocity (root and joints)
+scaled by each of `--speeds` (1: the clip's own state, 0: at rest), and tracked for
+`--seconds`. Per tracker and speed: the time up (first fall, `core.sim.falls`) at each
+phase, its mean, the runs up to the end, and the mean body error over the first second
+(frames before a fall). Deterministic. Prints a table; with --json the last line is one
+JSON object. Results: docs/tracker.md, session 17.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from core.actor.targets import plan_targets
+from core.data.foot_contact import pin_feet
+from core.data.library import load_library
+from core.data.motion import Motion
+from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
+from core.skills.evaluate import make_rollout, time_up, tracking_summary
+
+
+def phase_starts(clip: Motion, cycle_frames: int, phases: int, frames: int
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For `phases` start frames evenly spaced over the first `cycle_frames` of clip, the
+    clip's q (frames, 35) from there and its velocity qd (34,) at that frame."""
+    starts = np.linspace(0, cycle_frames, phases, endpoint=False).astype(int)
+    if starts[-1] + frames > clip.num_frames:
+        raise ValueError(f"{clip.name} has {clip.num_frames} frames, fewer than the "
+                         f"{starts[-1] + frames} the last phase needs")
+    return [(clip.q[s: s + frames], clip.qd[s]) for s in starts]
+
+
+def track_slowed(tracker: LoadedTracker, segments: list[tuple[np.ndarray, np.ndarray]],
+                 speed: float) -> list[dict[str, float | bool]]:
+    """Each segment (q (T, 35), qd (34,)) tracked from its first pose with its velocities
+    times `speed`: per run `time_up_s` [s], `fell` and `first_second_error_m` (mean body
+    error [m] over the first 30 frames, those before a fall)."""
+    rollout = make_rollout(tracker, None)
+    key = jax.random.PRNGKey(0)  # unused without perturbation
+    rows = []
+    for q, qd in segments:
+        ref = plan_targets(q)
+        pos = np.asarray(rollout(jnp.asarray(q[0], jnp.float32),
+                                 jnp.asarray(qd * speed, jnp.float32), ref, key))
+        ref_pos = np.asarray(ref.links.pos[1:])
+        summary = tracking_summary(pos, ref_pos)
+        up = round(summary["first_fall_s"] * 30) - 1 if summary["fell"] else len(pos)
+        shown = max(min(30, up), 1)
+        rows.append({"time_up_s": time_up({**summary, "seconds": len(pos) / 30.0}),
+                     "fell": summary["fell"],
+                     "first_second_error_m": float(np.linalg.norm(
+                         pos[:shown] - ref_pos[:shown], axis=-1).mean())})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clip", default="walk")
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="the clip with its stance feet pinned (core.data.foot_contact)")
+    parser.add_argument("--phases", type=int, default=8)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--speeds", type=float, nargs="+", default=[1.0, 0.5, 0.0],
+                        help="factors on the start frame's velocities")
+    parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    begin = time.perf_counter()
+    library = load_library()
+    if not library.is_loop(args.clip):
+        parser.error(f"{args.clip} is not a looping clip")
+    frames = round(args.seconds * 30) + 1
+    cycle = library.motion(args.clip).num_frames
+    clip = library.motion(args.clip, (cycle + frames) / 30.0)
+    if args.pin_feet:
+        clip = pin_feet(clip)
+    segments = phase_starts(clip, cycle, args.phases, frames)
+    results = {}
+    for directory in args.tracker:
+        tracker = load_tracker(directory)
+        for speed in args.speeds:
+            rows = track_slowed(tracker, segments, speed)
+            ups = [r["time_up_s"] for r in rows]
+            row = {"time_up_s": ups, "mean_time_up_s": float(np.mean(ups)),
+                   "up_to_end": int(sum(not r["fell"] for r in rows)),
+                   "first_second_error_m": float(np.mean([r["first_second_error_m"]
+                                                          for r in rows]))}
+            results.setdefault(str(directory), {})[str(speed)] = row
+            print(f"{directory}, speed x{speed}: up {np.round(ups, 2).tolist()} s, mean "
+                  f"{row['mean_time_up_s']:.2f} s, {row['up_to_end']} of {len(rows)} up "
+                  f"{args.seconds:g} s, first-second error {row['first_second_error_m']:.3f} m",
+                  flush=True)
+    result = {"clip": args.clip, "pinned_feet": args.pin_feet, "phases": args.phases,
+              "seconds": args.seconds, "trackers": results,
+              "bench_seconds": time.perf_counter() - begin}
+    if args.json:
+        print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
