@@ -31,7 +31,7 @@ from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.data.motion import Motion
 from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
-from core.skills.evaluate import make_rollout, time_up, tracking_summary
+from core.skills.evaluate import frames_up, make_rollout, time_up, tracking_summary
 
 
 def phase_starts(clip: Motion, cycle_frames: int, phases: int, frames: int
@@ -46,25 +46,26 @@ def phase_starts(clip: Motion, cycle_frames: int, phases: int, frames: int
 
 
 def track_slowed(tracker: LoadedTracker, segments: list[tuple[np.ndarray, np.ndarray]],
-                 speed: float) -> list[dict[str, float | bool]]:
+                 speeds: list[float]) -> dict[float, list[dict[str, float | bool]]]:
     """Each segment (q (T, 35), qd (34,)) tracked from its first pose with its velocities
-    times `speed`: per run `time_up_s` [s], `fell` and `first_second_error_m` (mean body
-    error [m] over the first 30 frames, those before a fall)."""
+    times each of `speeds` (one compiled rollout, each reference built once): per speed and
+    run `time_up_s` [s], `fell` and `first_second_error_m` (mean body error [m] over the
+    first 30 frames, those before a fall)."""
     rollout = make_rollout(tracker, None)
     key = jax.random.PRNGKey(0)  # unused without perturbation
-    rows = []
-    for q, qd in segments:
-        ref = plan_targets(q)
-        pos = np.asarray(rollout(jnp.asarray(q[0], jnp.float32),
-                                 jnp.asarray(qd * speed, jnp.float32), ref, key))
-        ref_pos = np.asarray(ref.links.pos[1:])
-        summary = tracking_summary(pos, ref_pos)
-        up = round(summary["first_fall_s"] * 30) - 1 if summary["fell"] else len(pos)
-        shown = max(min(30, up), 1)
-        rows.append({"time_up_s": time_up({**summary, "seconds": len(pos) / 30.0}),
-                     "fell": summary["fell"],
-                     "first_second_error_m": float(np.linalg.norm(
-                         pos[:shown] - ref_pos[:shown], axis=-1).mean())})
+    references = [(q, qd, plan_targets(q)) for q, qd in segments]
+    rows: dict[float, list[dict[str, float | bool]]] = {speed: [] for speed in speeds}
+    for speed in speeds:
+        for q, qd, ref in references:
+            pos = np.asarray(rollout(jnp.asarray(q[0], jnp.float32),
+                                     jnp.asarray(qd * speed, jnp.float32), ref, key))
+            ref_pos = np.asarray(ref.links.pos[1:])
+            summary = tracking_summary(pos, ref_pos)
+            shown = max(min(30, frames_up(summary, len(pos))), 1)
+            rows[speed].append({"time_up_s": time_up({**summary, "seconds": len(pos) / 30.0}),
+                                "fell": summary["fell"],
+                                "first_second_error_m": float(np.linalg.norm(
+                                    pos[:shown] - ref_pos[:shown], axis=-1).mean())})
     return rows
 
 
@@ -93,8 +94,7 @@ def main() -> None:
     results = {}
     for directory in args.tracker:
         tracker = load_tracker(directory)
-        for speed in args.speeds:
-            rows = track_slowed(tracker, segments, speed)
+        for speed, rows in track_slowed(tracker, segments, args.speeds).items():
             ups = [r["time_up_s"] for r in rows]
             row = {"time_up_s": ups, "mean_time_up_s": float(np.mean(ups)),
                    "up_to_end": int(sum(not r["fell"] for r in rows)),

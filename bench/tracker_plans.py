@@ -45,7 +45,7 @@ from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
-from core.skills.evaluate import make_rollout, time_up, tracking_summary
+from core.skills.evaluate import frames_up, make_rollout, time_up, tracking_summary
 
 
 def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str = WAYPOINT_TEXT,
@@ -83,8 +83,7 @@ def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarr
                                  jnp.zeros(q.shape[1] - 1), ref, key))[: len(q) - 1]
         ref_pos = np.asarray(ref.links.pos[1: len(q)])
         summary = tracking_summary(pos, ref_pos)
-        # Frame i is the state after i + 1 control steps; a fall at frame i leaves i up.
-        up_frames = round(summary["first_fall_s"] * 30) - 1 if summary["fell"] else len(pos)
+        up_frames = frames_up(summary, len(pos))
         execute = min(execute_frames, len(pos))
         shown = max(min(execute, up_frames), 1)
         error = np.linalg.norm(pos[:shown] - ref_pos[:shown], axis=-1).mean()

@@ -76,6 +76,7 @@ def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
     # At rest under a walking reference the body lags from the first step: the error over
     # the first second is several times that of the start on the clip's own velocities.
     tracker = load_tracker(checkpoints / "walk_specialist")
-    (own,), (rest,) = (track_slowed(tracker, segments[:1], speed) for speed in (1.0, 0.0))
+    runs = track_slowed(tracker, segments[:1], [1.0, 0.0])
+    (own,), (rest,) = runs[1.0], runs[0.0]
     assert own["time_up_s"] == pytest.approx(1.0)  # 30 steps, no fall
     assert rest["first_second_error_m"] > 3 * own["first_second_error_m"]

@@ -127,14 +127,13 @@ def ramp_clock(q: np.ndarray, history_frames: int, frames: int, start_pace_m_s: 
     if plan_pace < 1e-3:
         return q
     start_rate = min(start_pace_m_s / plan_pace, 1.0)
-    # Clock of output step j (j = 1, 2, ...): trapezoid over the rate, in plan frames after
-    # the history's last (plan frame k - 1 is clock 0).
-    clock, j = [0.0], 0
-    while clock[-1] < new:
-        j += 1
-        rates = start_rate + (1.0 - start_rate) * smoothstep(np.array([j - 1, j]) / frames)
-        clock.append(clock[-1] + rates.mean())
-    at = np.minimum(np.array(clock[1:]), new) + (k - 1)  # fractional plan frames
+    # Clock after output step j = 1, 2, ...: the trapezoid sum of the rate, in plan frames
+    # after the history's last (plan frame k - 1 is clock 0). The rate is at least
+    # start_rate and 1 after the ramp, so new + frames steps always reach the plan's end.
+    rate = start_rate + (1.0 - start_rate) * smoothstep(np.arange(new + frames + 1) / frames)
+    clock = np.cumsum(0.5 * (rate[:-1] + rate[1:]))
+    steps = int(np.searchsorted(clock, new)) + 1  # the first step at or past the end
+    at = np.minimum(clock[:steps], new) + (k - 1)  # fractional plan frames
     low = np.minimum(np.floor(at).astype(int), total - 2)
     frac = at - low
     out = (1.0 - frac[:, None]) * q[low] + frac[:, None] * q[low + 1]

@@ -130,6 +130,13 @@ def tracking_summary(pos: np.ndarray, ref_pos: np.ndarray, control_hz: float = 3
             "first_fall_s": float((np.argmax(fallen) + 1) / control_hz) if fell else None}
 
 
+def frames_up(summary: dict[str, float | bool | None], frames: int,
+              control_hz: float = 30.0) -> int:
+    """Frames of a `tracking_summary` of `frames` frames before its first fall (all of them
+    without one): frame i is the state after i + 1 control steps, so a fall there leaves i."""
+    return round(summary["first_fall_s"] * control_hz) - 1 if summary["fell"] else frames
+
+
 def time_up(run: dict[str, float]) -> float:
     """[s] how long a `ClipEvaluator.run` stayed up: its first fall, or its whole length."""
     return run["first_fall_s"] if run["fell"] else run["seconds"]
