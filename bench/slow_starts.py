@@ -1,7 +1,7 @@
 """Trackers started slower than their reference: `python -m bench.slow_starts`
 
     .venv/bin/python -m bench.slow_starts [--clip walk] [--pin-feet] [--phases 8]
-        [--seconds 5] [--speeds 1 0.5 0] [--tracker DIR ...] [--json]
+        [--seconds 5] [--speeds 1 0.5 0] [--ramp N] [--tracker DIR ...] [--json]
 
 In the product every plan after a reset starts the character at rest while the plan walks
 off at full pace (`bench.tracker_plans`); every tracker so far falls about 1.3 s into such a
@@ -9,10 +9,13 @@ plan. This bench asks the same of the clips themselves, with the planner out of 
 clip (looped, optionally with pinned stance feet) is started at `--phases` evenly spaced
 phases of its first cycle, in the clip's own pose but with every velocity (root and joints)
 scaled by each of `--speeds` (1: the clip's own state, 0: at rest), and tracked for
-`--seconds`. Per tracker and speed: the time up (first fall, `core.sim.falls`) at each
-phase, its mean, the runs up to the end, and the mean body error over the first second
-(frames before a fall). Deterministic. Prints a table; with --json the last line is one
-JSON object. Results: docs/tracker.md, session 17.
+`--seconds`. With `--ramp N` the reference is slowed with its start too: its clock starts at
+the speed and reaches the clip's own by a smoothstep over N frames
+(`core.actor.targets.retime_from`, what the actor's `start_ramp_frames` does to a plan from
+standing, and `--slow-start-ramp` to a training window). Per tracker and speed: the time up
+(first fall, `core.sim.falls`) at each phase, its mean, the runs up to the end, and the
+mean body error over the first second (frames before a fall). Deterministic. Prints a
+table; with --json the last line is one JSON object. Results: docs/tracker.md, sessions 17-18.
 """
 
 from __future__ import annotations
@@ -26,12 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from core.actor.targets import plan_targets
+from core.actor.targets import plan_targets, retime_from
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.data.motion import Motion
 from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
 from core.skills.evaluate import frames_up, make_rollout, time_up, tracking_summary
+from core.skills.tracker import TrackTarget
 
 
 def phase_starts(clip: Motion, cycle_frames: int, phases: int, frames: int
@@ -45,20 +49,36 @@ def phase_starts(clip: Motion, cycle_frames: int, phases: int, frames: int
     return [(clip.q[s: s + frames], clip.qd[s]) for s in starts]
 
 
-def track_slowed(tracker: LoadedTracker, segments: list[tuple[np.ndarray, np.ndarray]],
-                 speeds: list[float]) -> dict[float, list[dict[str, float | bool]]]:
-    """Each segment (q (T, 35), qd (34,)) tracked from its first pose with its velocities
-    times each of `speeds` (one compiled rollout, each reference built once): per speed and
-    run `time_up_s` [s], `fell` and `first_second_error_m` (mean body error [m] over the
-    first 30 frames, those before a fall)."""
+def slowed_references(segments: list[tuple[np.ndarray, np.ndarray]], speeds: list[float],
+                      frames: int, ramp_frames: int = 0
+                      ) -> dict[float, list[tuple[np.ndarray, np.ndarray, TrackTarget]]]:
+    """Per speed, each segment (q (T, 35), qd (34,)) as (first pose q (35,), start velocity
+    qd x speed (34,), TrackTarget of `frames` frames): with `ramp_frames` > 0 the reference
+    re-timed to start at the speed (`retime_from`), else as it is (built once for all
+    speeds)."""
+    plain = [plan_targets(q[:frames]) for q, _ in segments]
+    out = {}
+    for speed in speeds:
+        out[speed] = [(q[0], qd * speed,
+                       plan_targets(retime_from(q, 1, ramp_frames, speed)[:frames])
+                       if ramp_frames > 0 else ref)
+                      for (q, qd), ref in zip(segments, plain, strict=True)]
+    return out
+
+
+def track_slowed(tracker: LoadedTracker,
+                 references: dict[float, list[tuple[np.ndarray, np.ndarray, TrackTarget]]]
+                 ) -> dict[float, list[dict[str, float | bool]]]:
+    """Each reference of `slowed_references` tracked from its start (one compiled rollout):
+    per speed and run `time_up_s` [s], `fell` and `first_second_error_m` (mean body error
+    [m] over the first 30 frames, those before a fall)."""
     rollout = make_rollout(tracker, None)
     key = jax.random.PRNGKey(0)  # unused without perturbation
-    references = [(q, qd, plan_targets(q)) for q, qd in segments]
-    rows: dict[float, list[dict[str, float | bool]]] = {speed: [] for speed in speeds}
-    for speed in speeds:
-        for q, qd, ref in references:
-            pos = np.asarray(rollout(jnp.asarray(q[0], jnp.float32),
-                                     jnp.asarray(qd * speed, jnp.float32), ref, key))
+    rows: dict[float, list[dict[str, float | bool]]] = {speed: [] for speed in references}
+    for speed, runs in references.items():
+        for q0, qd0, ref in runs:
+            pos = np.asarray(rollout(jnp.asarray(q0, jnp.float32),
+                                     jnp.asarray(qd0, jnp.float32), ref, key))
             ref_pos = np.asarray(ref.links.pos[1:])
             summary = tracking_summary(pos, ref_pos)
             shown = max(min(30, frames_up(summary, len(pos))), 1)
@@ -78,6 +98,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--speeds", type=float, nargs="+", default=[1.0, 0.5, 0.0],
                         help="factors on the start frame's velocities")
+    parser.add_argument("--ramp", type=int, default=0,
+                        help="re-time the reference from each speed to the clip's own over "
+                             "this many frames (0: the reference as it is)")
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -87,14 +110,16 @@ def main() -> None:
         parser.error(f"{args.clip} is not a looping clip")
     frames = round(args.seconds * 30) + 1
     cycle = library.motion(args.clip).num_frames
-    clip = library.motion(args.clip, (cycle + frames) / 30.0)
+    # A re-timed reference covers fewer of the clip's frames: frames + ramp is enough.
+    clip = library.motion(args.clip, (cycle + frames + args.ramp) / 30.0)
     if args.pin_feet:
         clip = pin_feet(clip)
-    segments = phase_starts(clip, cycle, args.phases, frames)
+    references = slowed_references(phase_starts(clip, cycle, args.phases, frames + args.ramp),
+                                   args.speeds, frames, args.ramp)
     results = {}
     for directory in args.tracker:
         tracker = load_tracker(directory)
-        for speed, rows in track_slowed(tracker, segments, args.speeds).items():
+        for speed, rows in track_slowed(tracker, references).items():
             ups = [r["time_up_s"] for r in rows]
             row = {"time_up_s": ups, "mean_time_up_s": float(np.mean(ups)),
                    "up_to_end": int(sum(not r["fell"] for r in rows)),
@@ -106,6 +131,7 @@ def main() -> None:
                   f"{args.seconds:g} s, first-second error {row['first_second_error_m']:.3f} m",
                   flush=True)
     result = {"clip": args.clip, "pinned_feet": args.pin_feet, "phases": args.phases,
+              "ramp_frames": args.ramp,
               "seconds": args.seconds, "trackers": results,
               "bench_seconds": time.perf_counter() - begin}
     if args.json:

@@ -1,7 +1,8 @@
 """Trackers on the planner's first plans from standing: `python -m bench.tracker_plans`
 
     .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...]
-        [--seam-blend N ...] [--path-ease N ...] [--start-ramp N ...] [--pin-feet] [--json]
+        [--seam-blend N ...] [--path-ease N ...] [--start-ramp N ...] [--pin-feet]
+        [--start-speed 0 ...] [--start-frame K] [--no-waypoint] [--json]
 
 In the waypoint task (`bench.actor`) every episode and every reset starts the character
 standing, and the planner's plan starts a gait from there. The task's falls come about every
@@ -20,6 +21,13 @@ the mean body-position error over those first 2 s (frames before a fall), and fl
 (the pelvis within 0.5 m of it on the ground before any fall). Per plan set, how fast the
 plans' planted ankles slide (the captured clips slide theirs, docs/tracker.md session 12);
 `--pin-feet` adds each set with its stance feet pinned (`core.data.foot_contact.pin_feet`).
+`--start-speed F ...` starts the character with F times the plan's own velocity at its frame
+0 instead of at rest (0, the product's reset), one row per factor; `--start-frame K` cuts
+each plan's first K frames, so the character starts in the plan's pose at frame K (with
+`--start-speed 1`: its pose and velocity there, the plan's own state, as the clips are
+started in `bench.tracker`). Flags are then judged from there. `--no-waypoint` plans each
+from the instruction alone (`ActorConfig.plan_frames`, no flag inpainted; flags reached
+are then not counted).
 Prints a table; with --json the last line is one JSON object.
 """
 
@@ -49,12 +57,14 @@ from core.skills.evaluate import frames_up, make_rollout, time_up, tracking_summ
 
 
 def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str = WAYPOINT_TEXT,
-                   progress: bool = True) -> list[np.ndarray]:
+                   progress: bool = True, waypoints: bool = True) -> list[np.ndarray]:
     """For each flag of flags (N, 2) [m], the plan q (T_k, 35) world [m, rad] that
     `generate(actor, instruction, ..., [flag], seed=seed + k)` starts with: from standing at
-    the origin (its frame 0, the one-frame history), towards the flag."""
+    the origin (its frame 0, the one-frame history), towards the flag (without
+    `waypoints`: the plan sampled with the same key and no flag)."""
     history = np.asarray(humanoid_q(actor.standing()))[None]
-    return [sample_plan(actor, instruction, history, flag, first_plan_key(seed + k))[0]
+    return [sample_plan(actor, instruction, history, flag if waypoints else None,
+                        first_plan_key(seed + k))[0]
             for k, flag in enumerate(tqdm(flags, desc="plans", disable=not progress))]
 
 
@@ -65,10 +75,11 @@ def hold_last(q: np.ndarray, frames: int) -> np.ndarray:
 
 def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarray,
                 execute_frames: int = ActorConfig.execute_frames,
-                reach_m: float = ActorConfig.waypoint_reach_m, progress: bool = True
-                ) -> list[dict[str, float | bool | None]]:
-    """Each plan followed by the tracker from rest at its frame 0 (one compiled rollout: the
-    plans are padded to the longest by holding their last frame). Per plan: `time_up_s`
+                reach_m: float = ActorConfig.waypoint_reach_m, progress: bool = True,
+                start_speed: float = 0.0) -> list[dict[str, float | bool | None]]:
+    """Each plan followed by the tracker from its frame 0, at rest or with `start_speed`
+    times the plan's velocity there (one compiled rollout: the plans are padded to the
+    longest by holding their last frame). Per plan: `time_up_s`
     [s], `fell`, `up_at_execute` (up for min(execute_frames, plan) frames),
     `execute_error_m` (mean body error [m] over the frames before both execute_frames and
     any fall), `reached` (pelvis within reach_m [m] of the flag before any fall)."""
@@ -79,8 +90,9 @@ def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarr
     for q, flag in zip(tqdm(plans, desc="tracking", disable=not progress), flags, strict=True):
         padded = hold_last(q, longest)
         ref = plan_targets(padded)
+        qd0 = start_speed * Motion("plan", np.asarray(q[:2], np.float64)).qd[0]
         pos = np.asarray(rollout(jnp.asarray(padded[0], jnp.float32),
-                                 jnp.zeros(q.shape[1] - 1), ref, key))[: len(q) - 1]
+                                 jnp.asarray(qd0, jnp.float32), ref, key))[: len(q) - 1]
         ref_pos = np.asarray(ref.links.pos[1: len(q)])
         summary = tracking_summary(pos, ref_pos)
         up_frames = frames_up(summary, len(pos))
@@ -163,6 +175,13 @@ def main() -> None:
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
     parser.add_argument("--pin-feet", action="store_true",
                         help="also track every plan set with its stance feet pinned")
+    parser.add_argument("--start-speed", type=float, nargs="+", default=[0.0],
+                        help="start with these factors on the plan's own frame-0 velocity "
+                             "(0: at rest, the product's reset)")
+    parser.add_argument("--start-frame", type=int, default=0,
+                        help="start each plan at this frame (its first ones cut)")
+    parser.add_argument("--no-waypoint", action="store_true",
+                        help="plan from the instruction alone, no flag inpainted")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     begin = time.perf_counter()
@@ -174,14 +193,17 @@ def main() -> None:
         name = f"ease {ease}, blend {blend}, ramp {ramp}"
         config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend,
                              start_ramp_frames=ramp)
-        sampled = standing_plans(Actor(planner, trackers[0], config), flags, args.seed)
+        sampled = [q[args.start_frame:] for q in
+                   standing_plans(Actor(planner, trackers[0], config), flags, args.seed,
+                                  waypoints=not args.no_waypoint)]
         variants = [(name, sampled)]
         if args.pin_feet:
             variants.append((f"{name}, pinned feet", with_pinned_feet(sampled)))
         for label, plans in variants:
             lengths = [(len(q) - 1) / 30.0 for q in plans]
             about = {"path_ease_frames": ease, "seam_blend_frames": blend,
-                     "start_ramp_frames": ramp,
+                     "start_ramp_frames": ramp, "start_frame": args.start_frame,
+                     "waypoints": not args.no_waypoint,
                      "pinned_feet": plans is not sampled, "mean_plan_s": float(np.mean(lengths)),
                      **seam_jump(plans), **planted_sliding(plans)}
             plan_sets[label] = (plans, about)
@@ -194,11 +216,15 @@ def main() -> None:
                   f"{about['left_foot_planted_m_s']:.3f} (left) m/s", flush=True)
     results = {}
     for directory, tracker in zip(args.tracker, trackers, strict=True):
-        for name, (plans, _) in plan_sets.items():
+        for (set_name, (plans, _)), speed in itertools.product(plan_sets.items(),
+                                                               args.start_speed):
+            name = set_name if speed == 0.0 else f"{set_name}, start x{speed:g}"
             start = time.perf_counter()
-            rows = track_plans(tracker, plans, flags)
+            rows = track_plans(tracker, plans, flags, start_speed=speed)
             s = {**summarise(rows), "seconds": time.perf_counter() - start,
                  "time_up_s": [r["time_up_s"] for r in rows]}
+            if args.no_waypoint:
+                s["flags_reached"] = None  # no flag was planned for
             results.setdefault(str(directory), {})[name] = s
             print(f"{directory}, {name}: up {s['mean_time_up_s']:.2f} s on average, "
                   f"{s['followed_to_end']} of {len(rows)} followed to the end, "

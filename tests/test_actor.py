@@ -325,6 +325,15 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     summary = summarise(rows)
     assert summary["followed_to_end"] == 2 + (not walk["fell"])
     assert summary["flags_reached"] == 1 + walk["reached"]
+    # Started with the plan's own velocity: a still plan's is zero, a walking one's is not.
+    moving = track_plans(actor.tracker, [still, plans[1]], flags, progress=False,
+                         start_speed=1.0)
+    assert moving[0] == rows[0]
+    assert moving[1]["execute_error_m"] != walk["execute_error_m"]
+    # Without a waypoint: the plan of the same key for the instruction alone.
+    free = standing_plans(actor, flags[:1], seed=3, progress=False, waypoints=False)
+    assert len(free[0]) == actor.config.plan_frames
+    np.testing.assert_allclose(free[0][0], plans[0][0], atol=1e-6)  # from the same standing
 
 
 def test_plan_bench_measures_and_pins_the_plans_sliding_feet(library: MotionLibrary):

@@ -217,12 +217,13 @@ def test_slow_start_scales_every_velocity_of_its_share_of_windows(library):
     run = jax.jit(lambda key: slow_start(config, FAST_SIM, sys, state, key))
     scales = []
     for seed in range(40):
-        slowed = run(jax.random.PRNGKey(seed))
+        slowed, factor = run(jax.random.PRNGKey(seed))
         np.testing.assert_allclose(np.asarray(humanoid_q(slowed)), np.asarray(bank.q[10]),
                                    atol=1e-6)  # the pose is kept
         scale = float(np.dot(np.asarray(humanoid_qd(slowed)), qd) / np.dot(qd, qd))
         # One factor for the root and every joint alike.
         np.testing.assert_allclose(np.asarray(humanoid_qd(slowed)), scale * qd, atol=1e-5)
+        assert float(factor) == pytest.approx(scale, abs=1e-5)  # the factor it reports
         scales.append(scale)
     scales = np.array(scales)
     kept = np.isclose(scales, 1.0, atol=1e-6)
@@ -231,8 +232,63 @@ def test_slow_start_scales_every_velocity_of_its_share_of_windows(library):
     assert scales[~kept].min() < 0.3 and scales[~kept].max() > 0.7  # spread over [0, 1)
     off = replace(TrainConfig(), slow_start_share=0.0)
     np.testing.assert_allclose(
-        np.asarray(humanoid_qd(slow_start(off, FAST_SIM, sys, state, jax.random.PRNGKey(0)))),
-        qd, atol=1e-6)
+        np.asarray(humanoid_qd(slow_start(off, FAST_SIM, sys, state,
+                                          jax.random.PRNGKey(0))[0])), qd, atol=1e-6)
+
+
+def test_slowed_windows_train_against_a_reference_slowed_with_them(library):
+    """With --slow-start-ramp the windows started slowed are scored against a reference
+    that starts as slow as they do: their body error is lower than against the reference
+    walking off at full pace (a random network, no demo replay, 0.5 s windows)."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    norm = normalizer_from_bank(bank)
+    sys = load_system(FAST_SIM)
+    params = init_params(TINY_SKILL, seed=0)
+    start = jnp.asarray(int(window_starts(bank, 16)[20]))
+    errors = {}
+    for ramp in (0, 30):
+        config = replace(TrainConfig(), window=15, truncate_every=15, batch=1,
+                         slow_start_share=1.0, slow_start_ramp=ramp, replay_threshold_m=10.0)
+        loss_fn = jax.jit(make_rollout_loss(config, TINY_SKILL, FAST_SIM, sys,
+                                            SkillCVAE(TINY_SKILL), bank, norm))
+        errors[ramp] = [float(loss_fn(params, jax.random.PRNGKey(seed), start)[1].body_error_m)
+                        for seed in range(3)]
+    # Each window's slowing factor is drawn in [0, 1): the nearer 1, the less it changes.
+    assert np.all(np.array(errors[30]) < np.array(errors[0])), errors
+    assert np.mean(errors[30]) < 0.7 * np.mean(errors[0]), errors
+
+
+def test_slowed_window_starts_at_its_rate_and_catches_up_with_the_reference(library):
+    """A window re-timed from rest holds its first frame with zero velocity, then moves
+    along the same frames ever faster, its velocities scaled by the clock's rate, and runs at
+    the reference's own rate after the ramp; at rate 1 it is the window itself."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    start, length, ramp = 12, 49, 30
+    q, qd, links = bank.window(jnp.int32(start), length)
+    slowed = jax.jit(bank.slowed_window, static_argnums=(1, 3))
+    same = slowed(jnp.int32(start), length, jnp.float32(1.0), ramp)
+    for got, want in zip(jax.tree.leaves(same), jax.tree.leaves((q, qd, links)), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+    rest_q, rest_qd, rest_links = slowed(jnp.int32(start), length, jnp.float32(0.0), ramp)
+    rq, rqd = np.asarray(rest_q), np.asarray(rest_qd)
+    np.testing.assert_allclose(rq[0], np.asarray(q[0]), atol=1e-6)
+    np.testing.assert_allclose(rqd[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rest_links.vel[0]), 0.0, atol=1e-6)
+    # The pelvis advances along the reference's path, ever faster, never past its frames.
+    travelled = np.linalg.norm(rq[:, :2] - rq[0, :2], axis=-1)
+    reference = np.linalg.norm(np.asarray(q[:, :2] - q[0, :2]), axis=-1)
+    assert np.all(np.diff(travelled) > -1e-4) and travelled[-1] < reference[-1]
+    steps = np.linalg.norm(np.diff(rq[:, :2], axis=0), axis=-1)
+    assert steps[:3].mean() < 0.1 * steps[ramp:].mean()
+    # After the ramp a step covers one reference frame: the reference's own pace.
+    ref_steps = np.linalg.norm(np.diff(np.asarray(q[:, :2]), axis=0), axis=-1)
+    assert steps[ramp:].mean() == pytest.approx(ref_steps[ramp - 15:].mean(), rel=0.15)
+    # Velocities ride with the clock: zero at the start, the reference's after the ramp.
+    speed = np.linalg.norm(rqd[:, :2], axis=-1)
+    assert speed[0] < 1e-6 and speed[ramp:].mean() == pytest.approx(
+        np.linalg.norm(np.asarray(qd[:, :2]), axis=-1).mean(), rel=0.15)
+    unit = np.linalg.norm(np.asarray(rest_links.rot), axis=-1)
+    np.testing.assert_allclose(unit, 1.0, atol=1e-5)
 
 
 def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, rollout_setup):

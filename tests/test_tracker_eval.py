@@ -62,7 +62,7 @@ def test_the_bench_refuses_clips_the_library_does_not_have(monkeypatch, capsys):
 
 def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
         library: MotionLibrary, checkpoints: Path):
-    from bench.slow_starts import phase_starts, track_slowed
+    from bench.slow_starts import phase_starts, slowed_references, track_slowed
 
     cycle = library.motion("walk").num_frames
     clip = library.motion("walk", 3.0)
@@ -76,7 +76,13 @@ def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
     # At rest under a walking reference the body lags from the first step: the error over
     # the first second is several times that of the start on the clip's own velocities.
     tracker = load_tracker(checkpoints / "walk_specialist")
-    runs = track_slowed(tracker, segments[:1], [1.0, 0.0])
+    runs = track_slowed(tracker, slowed_references(segments[:1], [1.0, 0.0], 31))
     (own,), (rest,) = runs[1.0], runs[0.0]
     assert own["time_up_s"] == pytest.approx(1.0)  # 30 steps, no fall
     assert rest["first_second_error_m"] > 3 * own["first_second_error_m"]
+    # A reference re-timed from rest starts at rest: the same start lags far less.
+    ramped = slowed_references(phase_starts(clip, cycle, 4, 61)[:1], [1.0, 0.0], 31, 30)
+    plain = slowed_references(segments[:1], [1.0], 31)[1.0][0][2]
+    np.testing.assert_allclose(ramped[1.0][0][2].links.pos, plain.links.pos, atol=1e-5)
+    (ramped_rest,) = track_slowed(tracker, {0.0: ramped[0.0]})[0.0]
+    assert ramped_rest["first_second_error_m"] < 0.5 * rest["first_second_error_m"]

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from core.data.motion import Motion
-from core.easing import smoothstep
+from core.easing import eased_clock, smoothstep
 from core.planner.features import CanonicalFrame
 from core.rotations import quat_conj, quat_mul, quat_slerp
 from core.skills.observation import LinkState
@@ -111,29 +111,39 @@ def ramp_clock(q: np.ndarray, history_frames: int, frames: int, start_pace_m_s: 
 
     A plan from standing walks off at full pace from its first frame, and every tracker,
     started at rest under a reference already walking, falls about 1.2 s in, on the clips as
-    on the plans (docs/tracker.md, session 17). Here the plan's clock runs at rate r0 (the
+    on the plans (docs/tracker.md, session 17). Here the plan's clock starts at rate r0 (the
     history's pace over the plan's own over its first `frames` new frames, at most 1) at the
-    seam and speeds up to 1 with a smoothstep over `frames`: the same motion, slowed at its
-    start, so the body accelerates with it. Frames are interpolated (root and hinges
-    linearly, the pelvis rotation by slerp); the plan gets longer by up to frames / 2; the
-    history frames are untouched. frames <= 0, or a plan that does not move, returns q.
+    seam (`retime_from`). frames <= 0, or a plan that does not move, returns q.
     """
-    k, total = history_frames, len(q)
-    new = total - k
+    k, new = history_frames, len(q) - history_frames
     if frames <= 0 or new < 2:
         return q
     span = q[k - 1: k + min(frames, new)]
     plan_pace = np.linalg.norm(np.diff(span[:, :2], axis=0), axis=-1).mean() * 30.0
     if plan_pace < 1e-3:
         return q
-    start_rate = min(start_pace_m_s / plan_pace, 1.0)
-    # Clock after output step j = 1, 2, ...: the trapezoid sum of the rate, in plan frames
-    # after the history's last (plan frame k - 1 is clock 0). The rate is at least
-    # start_rate and 1 after the ramp, so new + frames steps always reach the plan's end.
-    rate = start_rate + (1.0 - start_rate) * smoothstep(np.arange(new + frames + 1) / frames)
-    clock = np.cumsum(0.5 * (rate[:-1] + rate[1:]))
-    steps = int(np.searchsorted(clock, new)) + 1  # the first step at or past the end
-    at = np.minimum(clock[:steps], new) + (k - 1)  # fractional plan frames
+    return retime_from(q, k, frames, min(start_pace_m_s / plan_pace, 1.0))
+
+
+def retime_from(q: np.ndarray, history_frames: int, frames: int, start_rate: float
+                ) -> np.ndarray:
+    """The motion q (T, 35) world with its frames after the first `history_frames` re-timed:
+    the clock runs at `start_rate` (0..1) at the last history frame and speeds up to 1 with
+    a smoothstep over `frames` steps (`core.easing.eased_clock`), the same motion slowed at
+    its start, so the body accelerates with it. Frames are interpolated (root and hinges
+    linearly, the pelvis rotation by slerp); the motion gets longer by up to frames / 2;
+    the history frames are untouched. frames <= 0 returns q.
+    """
+    k, total = history_frames, len(q)
+    new = total - k
+    if frames <= 0 or new < 1:
+        return q
+    # The rate is at least start_rate and 1 after the ramp, so new + frames steps always
+    # reach the motion's end; plan frame k - 1 is clock 0.
+    _, eased = eased_clock(frames, new + frames)
+    clock = start_rate * np.arange(len(eased)) + (1.0 - start_rate) * eased
+    steps = int(np.searchsorted(clock[1:], new)) + 1  # the first step at or past the end
+    at = np.minimum(clock[1: steps + 1], new) + (k - 1)  # fractional plan frames
     low = np.minimum(np.floor(at).astype(int), total - 2)
     frac = at - low
     out = (1.0 - frac[:, None]) * q[low] + frac[:, None] * q[low + 1]

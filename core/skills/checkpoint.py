@@ -88,6 +88,7 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "pos_weight": "--pos-weight", "pose_weight": "--pose-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in",
                "slow_start_share": "--slow-start-share",
+               "slow_start_ramp": "--slow-start-ramp",
                "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",

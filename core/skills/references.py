@@ -19,6 +19,7 @@ import numpy as np
 
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
+from core.easing import eased_clock
 from core.skills.observation import LinkState
 from core.skills.tracker import Normalizer, reference_target, sim_features
 
@@ -37,6 +38,38 @@ class ReferenceBank(NamedTuple):
         """q (length, 35), qd (length, 34) and link states of frames start .. start+length-1."""
         idx = start + jnp.arange(length)
         return self.q[idx], self.qd[idx], jax.tree.map(lambda x: x[idx], self.links)
+
+    def slowed_window(self, start: jax.Array, length: int, start_rate: jax.Array,
+                      ramp_frames: int) -> tuple[jax.Array, jax.Array, LinkState]:
+        """`window` re-timed: its clock runs at `start_rate` (0..1) at frame `start` and
+        speeds up to 1 by a smoothstep over `ramp_frames` steps (`core.easing.eased_clock`,
+        as `core.actor.targets.retime_from` re-times a plan). Positions and rotations are
+        interpolated between the window's frames (rotations by normalised lerp), velocities
+        interpolated and scaled by the clock's rate. The clock covers at most the window,
+        so its last frames are reached only at rate 1; start_rate 1 is `window` itself."""
+        q, qd, links = self.window(start, length)
+        rate_table, clock_table = eased_clock(ramp_frames, length - 1)
+        at = start_rate * jnp.arange(length) + (1.0 - start_rate) * clock_table
+        rate = start_rate + (1.0 - start_rate) * rate_table
+        low = jnp.minimum(jnp.floor(at).astype(jnp.int32), length - 2)
+        frac = at - low
+
+        def lerp(x: jax.Array) -> jax.Array:
+            f = frac.reshape((length,) + (1,) * (x.ndim - 1))
+            return (1.0 - f) * x[low] + f * x[low + 1]
+
+        def nlerp(quat: jax.Array) -> jax.Array:
+            # The short way round, then back onto the unit sphere.
+            a, b = quat[low], quat[low + 1]
+            b = jnp.where(jnp.sum(a * b, axis=-1, keepdims=True) < 0.0, -b, b)
+            f = frac.reshape((length,) + (1,) * (quat.ndim - 1))
+            mixed = (1.0 - f) * a + f * b
+            return mixed / jnp.linalg.norm(mixed, axis=-1, keepdims=True)
+
+        scaled = lambda x: lerp(x) * rate.reshape((length,) + (1,) * (x.ndim - 1))  # noqa: E731
+        q_at = lerp(q).at[:, 3:7].set(nlerp(q[:, 3:7]))
+        return q_at, scaled(qd), LinkState(lerp(links.pos), nlerp(links.rot), scaled(links.vel),
+                                           scaled(links.ang))
 
 
 def build_bank(library: MotionLibrary, loop_seconds: float = 10.0,

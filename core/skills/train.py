@@ -76,6 +76,13 @@ class TrainConfig:
     # into such a plan, and into the walk itself started at rest (docs/tracker.md,
     # session 17). 0 = off.
     slow_start_share: float = 0.0
+    # Re-time the reference of each slowed window: its clock starts at the window's slowing
+    # factor and speeds up to 1 by a smoothstep over this many control steps, as the actor's
+    # `start_ramp_frames` re-times a plan from standing (core.actor.targets.ramp_clock), so a
+    # window started at rest is asked to accelerate with its reference instead of being
+    # left behind by it (and reset by demo replay before it could fall). 0 = the reference
+    # as it is.
+    slow_start_ramp: int = 0
     loop_seconds: float = 10.0  # looping clips are extended to this for sampling
     # Library clips the windows are drawn from; empty = every clip, mirrored included. One
     # clip makes a specialist, DiffMimic's setting (one policy per motion).
@@ -198,13 +205,14 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
 
 
 def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
-               key: jax.Array) -> Any:
+               key: jax.Array) -> tuple[Any, jax.Array]:
     """With probability `config.slow_start_share`, the state with all its velocities (root
-    and joints, qd (34,)) scaled by a factor uniform in [0, 1); otherwise the state."""
+    and joints, qd (34,)) scaled by a factor uniform in [0, 1); otherwise the state. Returns
+    the state and the factor (1 when not slowed)."""
     pick_key, scale_key = jax.random.split(key)
     slowed = jax.random.uniform(pick_key) < config.slow_start_share
     scale = jnp.where(slowed, jax.random.uniform(scale_key), 1.0)
-    return init(sim_config, sys, humanoid_q(state), humanoid_qd(state) * scale)
+    return init(sim_config, sys, humanoid_q(state), humanoid_qd(state) * scale), scale
 
 
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
@@ -224,10 +232,15 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         if config.lead_in > 0:
             state, steps = lead_in(params, lead_key, start, state)
             start = start + steps
+        scale = jnp.float32(1.0)
         if config.slow_start_share > 0.0:
             key, slow_key = jax.random.split(key)
-            state = slow_start(config, sim_config, sys, state, slow_key)
-        q, qd, ref = bank.window(start, config.window + 1)
+            state, scale = slow_start(config, sim_config, sys, state, slow_key)
+        if config.slow_start_ramp > 0:
+            q, qd, ref = bank.slowed_window(start, config.window + 1, scale,
+                                            config.slow_start_ramp)
+        else:
+            q, qd, ref = bank.window(start, config.window + 1)
         targets = reference_target(ref, q, qd)
 
         def step(carry, t):
@@ -433,6 +446,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--slow-start-share", type=float, default=TrainConfig.slow_start_share,
                         help="fraction of windows started with their velocities scaled by a "
                              "factor uniform in [0, 1)")
+    parser.add_argument("--slow-start-ramp", type=int, default=TrainConfig.slow_start_ramp,
+                        help="re-time a slowed window's reference to start at its factor and "
+                             "reach full speed over this many steps (0: as it is)")
     parser.add_argument("--clips", nargs="+", default=[],
                         help="train on these library clips only (default: all of them)")
     parser.add_argument("--pin-feet", action="store_true",
@@ -471,6 +487,7 @@ def main(argv: list[str] | None = None) -> None:
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
                      slow_start_share=args.slow_start_share,
+                     slow_start_ramp=args.slow_start_ramp,
                      clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
                      plan_share=args.plan_share)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
