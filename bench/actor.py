@@ -5,7 +5,8 @@ The paper's waypoint task on the whole system (planner + tracker + simulation, a
 instruction "a person walks forward", and success when the simulated pelvis comes within
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
 and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint;
-`--path-ease N`, `--seam-blend N` and `--start-ramp N` plan with other `ActorConfig` settings.
+`--path-ease N`, `--seam-blend N`, `--start-ramp N` and `--smooth S` plan with other
+`ActorConfig` settings.
 Prints a table; with --json the last line is one JSON object.
 """
 
@@ -44,13 +45,16 @@ def main() -> None:
                         help="ActorConfig.seam_blend_frames [frames]")
     parser.add_argument("--start-ramp", type=int, default=ActorConfig().start_ramp_frames,
                         help="ActorConfig.start_ramp_frames [frames]")
+    parser.add_argument("--smooth", type=float, default=ActorConfig().plan_smoothing_frames,
+                        help="ActorConfig.plan_smoothing_frames [frames]")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="tracker checkpoint directory (default: the committed one)")
     args = parser.parse_args()
     start = time.perf_counter()
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
     config = ActorConfig(assist=assist, path_ease_frames=args.path_ease,
-                         seam_blend_frames=args.seam_blend, start_ramp_frames=args.start_ramp)
+                         seam_blend_frames=args.seam_blend, start_ramp_frames=args.start_ramp,
+                         plan_smoothing_frames=args.smooth)
     actor = Actor(Planner.load(), load_tracker(args.tracker), config)
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
@@ -74,6 +78,7 @@ def main() -> None:
         "path_ease_frames": config.path_ease_frames,
         "seam_blend_frames": config.seam_blend_frames,
         "start_ramp_frames": config.start_ramp_frames,
+        "plan_smoothing_frames": config.plan_smoothing_frames,
         "tracker": str(args.tracker),
         "bench_seconds": time.perf_counter() - start,
     }

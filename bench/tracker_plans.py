@@ -1,7 +1,8 @@
 """Trackers on the planner's first plans from standing: `python -m bench.tracker_plans`
 
     .venv/bin/python -m bench.tracker_plans [--plans 50] [--seed 0] [--tracker DIR ...]
-        [--seam-blend N ...] [--path-ease N ...] [--start-ramp N ...] [--pin-feet]
+        [--seam-blend N ...] [--path-ease N ...] [--start-ramp N ...] [--smooth S ...]
+        [--pin-feet]
         [--start-speed 0 ...] [--start-frame K] [--no-waypoint] [--json]
 
 In the waypoint task (`bench.actor`) every episode and every reset starts the character
@@ -48,6 +49,7 @@ from core.actor.actor import Actor, ActorConfig
 from core.actor.session import first_plan_key, sample_plan
 from core.actor.targets import plan_targets
 from core.data.foot_contact import FEET, horizontal_speed, leg_of, pin_feet, stance_phases
+from core.data.library import load_library
 from core.data.motion import Motion
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
@@ -129,6 +131,16 @@ def seam_jump(plans: list[np.ndarray]) -> dict[str, float]:
             "first_step_root_m_s": float(np.median(speed))}
 
 
+def jitter(plans: list[np.ndarray]) -> dict[str, float]:
+    """How much the plans' frames jitter: the median over plans of the mean absolute second
+    difference of the hinges [rad] and of the pelvis position [m] per frame (`main` prints
+    the captured walk's beside them)."""
+    return {"hinge_second_difference_rad": float(np.median(
+                [np.abs(np.diff(q[:, 7:], 2, axis=0)).mean() for q in plans])),
+            "root_second_difference_m": float(np.median(
+                [np.linalg.norm(np.diff(q[:, :3], 2, axis=0), axis=-1).mean() for q in plans]))}
+
+
 def planted_sliding(plans: list[np.ndarray]) -> dict[str, float]:
     """Per foot, the median horizontal ankle speed [m/s] over the plans' stance frames
     (`core.data.foot_contact.stance_phases`, pooled over plans; NaN without any)."""
@@ -168,10 +180,13 @@ def main() -> None:
     parser.add_argument("--seam-blend", type=int, nargs="+",
                         default=[ActorConfig().seam_blend_frames],
                         help="ActorConfig.seam_blend_frames to plan with [frames]; one set "
-                             "of plans per combination of the three lists")
+                             "of plans per combination of the four lists")
     parser.add_argument("--start-ramp", type=int, nargs="+",
                         default=[ActorConfig().start_ramp_frames],
                         help="ActorConfig.start_ramp_frames to plan with [frames]")
+    parser.add_argument("--smooth", type=float, nargs="+",
+                        default=[ActorConfig().plan_smoothing_frames],
+                        help="ActorConfig.plan_smoothing_frames to plan with [frames]")
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
     parser.add_argument("--pin-feet", action="store_true",
                         help="also track every plan set with its stance feet pinned")
@@ -188,11 +203,17 @@ def main() -> None:
     trackers = [load_tracker(directory) for directory in args.tracker]
     flags = waypoint_targets(args.plans, np.random.default_rng(args.seed))
     planner = Planner.load()
+    walk_jitter = jitter([load_library().motion("walk").q])
+    print(f"the captured walk's second differences: "
+          f"{walk_jitter['hinge_second_difference_rad']:.4f} rad (hinges), "
+          f"{walk_jitter['root_second_difference_m']:.4f} m (pelvis)")
     plan_sets = {}
-    for ease, blend, ramp in itertools.product(args.path_ease, args.seam_blend, args.start_ramp):
-        name = f"ease {ease}, blend {blend}, ramp {ramp}"
+    for ease, blend, ramp, smooth in itertools.product(args.path_ease, args.seam_blend,
+                                                       args.start_ramp, args.smooth):
+        name = f"ease {ease}, blend {blend}, ramp {ramp}" + (f", smooth {smooth:g}"
+                                                             if smooth > 0 else "")
         config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend,
-                             start_ramp_frames=ramp)
+                             start_ramp_frames=ramp, plan_smoothing_frames=smooth)
         sampled = [q[args.start_frame:] for q in
                    standing_plans(Actor(planner, trackers[0], config), flags, args.seed,
                                   waypoints=not args.no_waypoint)]
@@ -202,10 +223,11 @@ def main() -> None:
         for label, plans in variants:
             lengths = [(len(q) - 1) / 30.0 for q in plans]
             about = {"path_ease_frames": ease, "seam_blend_frames": blend,
-                     "start_ramp_frames": ramp, "start_frame": args.start_frame,
+                     "start_ramp_frames": ramp, "plan_smoothing_frames": smooth,
+                     "start_frame": args.start_frame,
                      "waypoints": not args.no_waypoint,
                      "pinned_feet": plans is not sampled, "mean_plan_s": float(np.mean(lengths)),
-                     **seam_jump(plans), **planted_sliding(plans)}
+                     **seam_jump(plans), **planted_sliding(plans), **jitter(plans)}
             plan_sets[label] = (plans, about)
             print(f"{label}: {len(plans)} plans from standing, "
                   f"{about['mean_plan_s']:.2f} s on average; first step: hinges "
@@ -213,7 +235,9 @@ def main() -> None:
                   f"{about['later_step_hinge_rad']:.3f}), root "
                   f"{about['first_step_root_m_s']:.2f} m/s; planted ankles slide "
                   f"{about['right_foot_planted_m_s']:.3f} (right), "
-                  f"{about['left_foot_planted_m_s']:.3f} (left) m/s", flush=True)
+                  f"{about['left_foot_planted_m_s']:.3f} (left) m/s; second differences "
+                  f"{about['hinge_second_difference_rad']:.4f} rad (hinges), "
+                  f"{about['root_second_difference_m']:.4f} m (pelvis)", flush=True)
     results = {}
     for directory, tracker in zip(args.tracker, trackers, strict=True):
         for (set_name, (plans, _)), speed in itertools.product(plan_sets.items(),
@@ -231,6 +255,7 @@ def main() -> None:
                   f"{s['up_at_execute']} up for 2 s (error {s['execute_error_m']:.3f} m), "
                   f"{s['flags_reached']} flags reached", flush=True)
     result = {"plans": args.plans, "seed": args.seed, "instruction": WAYPOINT_TEXT,
+              "captured_walk": walk_jitter,
               "plan_sets": {name: about for name, (_, about) in plan_sets.items()},
               "trackers": results, "bench_seconds": time.perf_counter() - begin}
     if args.json:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bench.tracker_plans import (
+    jitter,
     planted_sliding,
     standing_plans,
     summarise,
@@ -26,6 +27,7 @@ from core.actor.targets import (
     history_pace,
     plan_targets,
     ramp_clock,
+    smooth_plan,
     waypoint_request,
 )
 from core.data.library import MotionLibrary
@@ -134,6 +136,32 @@ def test_a_ramped_clock_starts_the_plan_at_the_historys_pace():
     np.testing.assert_array_equal(ramp_clock(plan, 2, 0, start_pace_m_s=0.0), plan)
     still = np.stack([_standing_q(0.0, 0.0, 0.0)] * 20)
     np.testing.assert_array_equal(ramp_clock(still, 2, 30, start_pace_m_s=0.0), still)
+
+
+def test_smoothing_a_plan_removes_its_jitter_and_keeps_the_seam_and_the_path():
+    """smooth_plan: frame-to-frame noise on a walking plan is filtered out (second
+    differences, as `bench.tracker_plans.jitter` measures them, drop several times), the
+    history is kept, the first new frame continues it, and the path is the plan's."""
+    history = np.stack([_standing_q(0.0, 0.0, 0.0)] * 3)
+    clean = np.stack([_standing_q(0.04 * t, 0.0, 0.02 * t) for t in range(1, 91)])
+    clean[:, 7:] = 0.3 * np.sin(2.0 * np.pi * np.arange(90) / 30.0)[:, None]
+    plan = np.concatenate([history, clean])
+    noisy = plan.copy()
+    noisy[3:, 7:] += np.random.default_rng(0).normal(0.0, 0.02, (90, 28))
+    noisy[3:, :3] += np.random.default_rng(1).normal(0.0, 0.005, (90, 3))
+    smoothed = smooth_plan(noisy, 3, 2.0)
+    np.testing.assert_array_equal(smoothed[:3], noisy[:3])  # the history is kept
+    before, after = jitter([noisy[2:]]), jitter([smoothed[2:]])
+    assert after["hinge_second_difference_rad"] < 0.2 * before["hinge_second_difference_rad"]
+    assert after["root_second_difference_m"] < 0.3 * before["root_second_difference_m"]
+    # The first new frame continues the history (no step larger than a plan frame's)...
+    assert np.linalg.norm(smoothed[3, :2] - smoothed[2, :2]) < 0.06
+    # ...and the whole plan stays on the clean one's path and pose.
+    np.testing.assert_allclose(smoothed[10:-5, :3], plan[10:-5, :3], atol=0.01)
+    # A 1 s cycle keeps 92% of its amplitude under sigma = 2 frames (0.024 rad off at most).
+    assert np.abs(smoothed[10:-5, 7:] - plan[10:-5, 7:]).mean() < 0.02
+    np.testing.assert_allclose(np.linalg.norm(smoothed[:, 3:7], axis=1), 1.0)
+    np.testing.assert_array_equal(smooth_plan(noisy, 3, 0.0), noisy)
 
 
 def test_generate_is_continuous_across_replans(actor: Actor):
@@ -334,6 +362,24 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     free = standing_plans(actor, flags[:1], seed=3, progress=False, waypoints=False)
     assert len(free[0]) == actor.config.plan_frames
     np.testing.assert_allclose(free[0][0], plans[0][0], atol=1e-6)  # from the same standing
+
+
+def test_plan_bench_started_in_a_walks_own_state_follows_it(library: MotionLibrary,
+                                                            checkpoints: Path):
+    """bench.tracker_plans --start-speed 1 on the pinned walk instead of the planner's
+    plans: started in the clip's own pose and velocity the walk specialist follows it, as
+    bench.slow_starts has it; started at rest in the same pose it falls within 1.5 s."""
+    from core.data.foot_contact import pin_feet
+
+    cycle = library.motion("walk").num_frames
+    clip = pin_feet(library.motion("walk", (cycle + 91) / 30.0))
+    plans = [np.asarray(clip.q[s: s + 91], np.float32) for s in (0, cycle // 8)]
+    flags = np.zeros((2, 2), np.float32)
+    tracker = load_tracker(checkpoints / "walk_specialist")
+    moving = track_plans(tracker, plans, flags, progress=False, start_speed=1.0)
+    resting = track_plans(tracker, plans, flags, progress=False)
+    assert all(not row["fell"] for row in moving)  # 3 s, no fall
+    assert all(row["fell"] and row["time_up_s"] < 1.5 for row in resting)
 
 
 def test_plan_bench_measures_and_pins_the_plans_sliding_feet(library: MotionLibrary):

@@ -73,6 +73,10 @@ class ActorConfig:
     # 60 frames the committed tracker falls 207 instead of 257 times in bench.actor but
     # reaches 10 flags instead of 16 (docs/tracker.md, session 17).
     start_ramp_frames: int = 0
+    # Gaussian low-pass of a plan's new frames in time, sigma in frames
+    # (core.actor.targets.smooth_plan; 0: the plan as sampled): the planner's frames jitter
+    # from one to the next, and the tracker's targets take velocities by finite differences.
+    plan_smoothing_frames: float = 0.0
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset

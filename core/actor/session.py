@@ -46,6 +46,7 @@ from core.actor.targets import (
     history_pace,
     plan_targets,
     ramp_clock,
+    smooth_plan,
     waypoint_request,
 )
 from core.rotations import heading_angle
@@ -89,8 +90,8 @@ def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The plan a session samples: history (k, 35) world [m, rad] inpainted, towards the
     flag flag_xy (2,) world [m] if any (`waypoint_request` sizes it), else `plan_frames`,
-    its first new frames eased out of the history (`blend_seam`) and its clock started at
-    the history's pace (`ramp_clock`).
+    its first new frames eased out of the history (`blend_seam`), low-passed in time
+    (`smooth_plan`) and its clock started at the history's pace (`ramp_clock`).
     Returns (q (T, 35) world, frames [0, k) the history; the inpainted waypoint (2,) world
     [m], None without a flag)."""
     c = actor.config
@@ -105,7 +106,8 @@ def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
     waypoint_world = None if waypoint is None else np.asarray(
         plan.frame.xy_to_world(np.asarray(waypoint, np.float64)))
     blended = blend_seam(plan.in_world(), len(history), c.seam_blend_frames)
-    return (ramp_clock(blended, len(history), c.start_ramp_frames, history_pace(history)),
+    smoothed = smooth_plan(blended, len(history), c.plan_smoothing_frames)
+    return (ramp_clock(smoothed, len(history), c.start_ramp_frames, history_pace(history)),
             waypoint_world)
 
 

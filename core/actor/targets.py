@@ -11,6 +11,7 @@ import math
 
 import jax
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from core.data.motion import Motion
 from core.easing import eased_clock, smoothstep
@@ -94,6 +95,33 @@ def blend_seam(q: np.ndarray, history_frames: int, frames: int) -> np.ndarray:
                          np.broadcast_to(turn, (len(j), 4)), weight)
     out[rows, 3:7] = quat_mul(partial, out[rows, 3:7])
     return out.astype(q.dtype)
+
+
+def smooth_plan(q: np.ndarray, history_frames: int, sigma_frames: float) -> np.ndarray:
+    """The plan q (T, 35) world with its new frames low-passed in time.
+
+    The planner's frames jitter: the mean second difference per frame of the first plans'
+    hinges and pelvis is about 2x and 3x the captured walk's (`bench.tracker_plans`,
+    docs/tracker.md, session 18), and the tracker's targets take velocities by finite
+    differences, which amplify that jitter. Here every
+    coordinate of the frames from the history's last on is filtered by a Gaussian of
+    `sigma_frames` (the pelvis rotation sign-aligned frame to frame, then renormalised);
+    the filter moves that first frame, so its offset from the history's last is carried
+    into the new frames and faded out by a smoothstep over 3 sigma, as `blend_seam` does.
+    The history frames are untouched; sigma_frames <= 0 returns q.
+    """
+    k = history_frames
+    if sigma_frames <= 0 or len(q) - k < 1:
+        return q
+    span = np.array(q[k - 1:], np.float64)
+    quat = span[:, 3:7]
+    flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=-1) < 0.0, -1.0, 1.0))
+    quat[1:] *= flips[:, None]
+    smoothed = gaussian_filter1d(span, sigma_frames, axis=0, mode="nearest")
+    fade = 1.0 - smoothstep(np.arange(len(span)) / (3.0 * sigma_frames))
+    smoothed += fade[:, None] * (span[0] - smoothed[0])
+    smoothed[:, 3:7] /= np.linalg.norm(smoothed[:, 3:7], axis=-1, keepdims=True)
+    return np.concatenate([q[:k], smoothed[1:]]).astype(q.dtype)
 
 
 def history_pace(history: np.ndarray) -> float:
