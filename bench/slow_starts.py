@@ -56,14 +56,15 @@ def slowed_references(segments: list[tuple[np.ndarray, np.ndarray]], speeds: lis
     qd x speed (34,), TrackTarget of `frames` frames): with `ramp_frames` > 0 the reference
     re-timed to start at the speed (`retime_from`), else as it is (built once for all
     speeds)."""
-    plain = [plan_targets(q[:frames]) for q, _ in segments]
-    out = {}
-    for speed in speeds:
-        out[speed] = [(q[0], qd * speed,
-                       plan_targets(retime_from(q, 1, ramp_frames, speed)[:frames])
-                       if ramp_frames > 0 else ref)
-                      for (q, qd), ref in zip(segments, plain, strict=True)]
-    return out
+    if ramp_frames <= 0:
+        plain = [plan_targets(q[:frames]) for q, _ in segments]
+        return {speed: [(q[0], qd * speed, ref)
+                        for (q, qd), ref in zip(segments, plain, strict=True)]
+                for speed in speeds}
+    return {speed: [(q[0], qd * speed,
+                     plan_targets(retime_from(q, 1, ramp_frames, speed)[:frames]))
+                    for q, qd in segments]
+            for speed in speeds}
 
 
 def track_slowed(tracker: LoadedTracker,

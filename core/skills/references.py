@@ -20,6 +20,7 @@ import numpy as np
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.easing import eased_clock
+from core.rotations import quat_slerp
 from core.skills.observation import LinkState
 from core.skills.tracker import Normalizer, reference_target, sim_features
 
@@ -44,7 +45,7 @@ class ReferenceBank(NamedTuple):
         """`window` re-timed: its clock runs at `start_rate` (0..1) at frame `start` and
         speeds up to 1 by a smoothstep over `ramp_frames` steps (`core.easing.eased_clock`,
         as `core.actor.targets.retime_from` re-times a plan). Positions and rotations are
-        interpolated between the window's frames (rotations by normalised lerp), velocities
+        interpolated between the window's frames (rotations by slerp), velocities
         interpolated and scaled by the clock's rate. The clock covers at most the window,
         so its last frames are reached only at rate 1; start_rate 1 is `window` itself."""
         q, qd, links = self.window(start, length)
@@ -54,21 +55,21 @@ class ReferenceBank(NamedTuple):
         low = jnp.minimum(jnp.floor(at).astype(jnp.int32), length - 2)
         frac = at - low
 
+        def per_frame(x: jax.Array, ndim: int) -> jax.Array:
+            return x.reshape((length,) + (1,) * (ndim - 1))
+
         def lerp(x: jax.Array) -> jax.Array:
-            f = frac.reshape((length,) + (1,) * (x.ndim - 1))
+            f = per_frame(frac, x.ndim)
             return (1.0 - f) * x[low] + f * x[low + 1]
 
-        def nlerp(quat: jax.Array) -> jax.Array:
-            # The short way round, then back onto the unit sphere.
-            a, b = quat[low], quat[low + 1]
-            b = jnp.where(jnp.sum(a * b, axis=-1, keepdims=True) < 0.0, -b, b)
-            f = frac.reshape((length,) + (1,) * (quat.ndim - 1))
-            mixed = (1.0 - f) * a + f * b
-            return mixed / jnp.linalg.norm(mixed, axis=-1, keepdims=True)
+        def slerp(quat: jax.Array) -> jax.Array:
+            return quat_slerp(quat[low], quat[low + 1], per_frame(frac, quat.ndim - 1))
 
-        scaled = lambda x: lerp(x) * rate.reshape((length,) + (1,) * (x.ndim - 1))  # noqa: E731
-        q_at = lerp(q).at[:, 3:7].set(nlerp(q[:, 3:7]))
-        return q_at, scaled(qd), LinkState(lerp(links.pos), nlerp(links.rot), scaled(links.vel),
+        def scaled(x: jax.Array) -> jax.Array:
+            return lerp(x) * per_frame(rate, x.ndim)
+
+        q_at = lerp(q).at[:, 3:7].set(slerp(q[:, 3:7]))
+        return q_at, scaled(qd), LinkState(lerp(links.pos), slerp(links.rot), scaled(links.vel),
                                            scaled(links.ang))
 
 
