@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
-	train-evaluator train-walk-specialist bench-tracker bench-planner bench-serving browser \
+	train-evaluator train-walk-specialist train-locomotion bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
@@ -47,15 +47,26 @@ train-tracker: $(INSTALLED)
 # The walk specialist (checkpoints/walk_specialist/card.md, docs/tracker.md session 16): the
 # walk with pinned stance feet, 1.6 s windows; 150 iterations, then 60 more continued with a
 # learning-rate warm-up. About 40 min on 2 cores.
-WALK_SPECIALIST = --residual-on-feedforward --balance-feedback --feedback-on-current \
+SPECIALIST_RECIPE = --residual-on-feedforward --balance-feedback --feedback-on-current \
 	--pos-weight 0.2 --pose-weight 1 --learning-rate 0.0001 --lead-in 24 --window 48 \
-	--truncate-every 24 --replay-threshold 0.3 --clips walk --pin-feet
+	--truncate-every 24 --replay-threshold 0.3 --pin-feet
+WALK_SPECIALIST = $(SPECIALIST_RECIPE) --clips walk
 train-walk-specialist: $(INSTALLED)
 	$(PY) -m core.skills.train $(WALK_SPECIALIST) --iterations 150 --run-dir runs/walk_specialist1 \
 		--export runs/walk_specialist1_export
 	$(PY) -m core.skills.train $(WALK_SPECIALIST) --iterations 210 --warmup 20 \
 		--init-from runs/walk_specialist1_export --run-dir runs/walk_specialist2 \
 		--export checkpoints/walk_specialist
+
+# The locomotion tracker (checkpoints/locomotion/card.md, docs/tracker.md session 19): the
+# walk specialist continued with a warm-up on the 7 pinned locomotion clips (and mirrors) to
+# iteration 625. About 1 h on 2 cores.
+LOCOMOTION_CLIPS = walk run walker_forward walker_turn_left0 walker_turn_left1 \
+	walker_turn_right0 walker_turn_right1
+train-locomotion: $(INSTALLED)
+	$(PY) -m core.skills.train $(SPECIALIST_RECIPE) --clips $(LOCOMOTION_CLIPS) \
+		--iterations 625 --warmup 20 --init-from checkpoints/walk_specialist \
+		--run-dir runs/locomotion --export checkpoints/locomotion
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

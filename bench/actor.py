@@ -22,6 +22,7 @@ import numpy as np
 from core.actor.actor import Actor, ActorConfig
 from core.actor.offline import waypoint_episodes
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
+from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
 from core.planner.planner import Planner
 from core.sim.assist import AssistConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
@@ -49,13 +50,15 @@ def main() -> None:
                         help="ActorConfig.plan_smoothing_frames [frames]")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="tracker checkpoint directory (default: the committed one)")
+    parser.add_argument("--planner", type=Path, default=PLANNER_DIR,
+                        help="planner checkpoint directory (default: the committed one)")
     args = parser.parse_args()
     start = time.perf_counter()
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
     config = ActorConfig(assist=assist, path_ease_frames=args.path_ease,
                          seam_blend_frames=args.seam_blend, start_ramp_frames=args.start_ramp,
                          plan_smoothing_frames=args.smooth)
-    actor = Actor(Planner.load(), load_tracker(args.tracker), config)
+    actor = Actor(Planner.load(args.planner), load_tracker(args.tracker), config)
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
     reached, frames, falls, wall = [], [], 0, []
@@ -80,6 +83,7 @@ def main() -> None:
         "start_ramp_frames": config.start_ramp_frames,
         "plan_smoothing_frames": config.plan_smoothing_frames,
         "tracker": str(args.tracker),
+        "planner": str(args.planner),
         "bench_seconds": time.perf_counter() - start,
     }
     print(f"{INSTRUCTION!r}, {args.targets} targets in a 6 m square, {args.seconds:g} s each: "

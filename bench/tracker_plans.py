@@ -21,7 +21,7 @@ session executes of a plan before the next one takes over, `ActorConfig.execute_
 the mean body-position error over those first 2 s (frames before a fall), and flags reached
 (the pelvis within 0.5 m of it on the ground before any fall). Per plan set, how fast the
 plans' planted ankles slide (the captured clips slide theirs, docs/tracker.md session 12);
-`--pin-feet` adds each set with its stance feet pinned (`core.data.foot_contact.pin_feet`).
+`--pin-feet` adds each set with its stance feet pinned (`core.data.foot_contact.pin_feet_many`).
 `--start-speed F ...` starts the character with F times the plan's own velocity at its frame
 0 instead of at rest (0, the product's reset), one row per factor; `--start-frame K` cuts
 each plan's first K frames, so the character starts in the plan's pose at frame K (with
@@ -38,6 +38,7 @@ import argparse
 import itertools
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -48,10 +49,11 @@ from tqdm import tqdm
 from core.actor.actor import Actor, ActorConfig
 from core.actor.session import first_plan_key, sample_plan
 from core.actor.targets import plan_targets
-from core.data.foot_contact import FEET, horizontal_speed, leg_of, pin_feet, stance_phases
+from core.data.foot_contact import pin_feet_many, planted_sliding
 from core.data.library import load_library
 from core.data.motion import Motion
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
+from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
 from core.planner.planner import Planner
 from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
@@ -78,16 +80,21 @@ def hold_last(q: np.ndarray, frames: int) -> np.ndarray:
 def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarray,
                 execute_frames: int = ActorConfig.execute_frames,
                 reach_m: float = ActorConfig.waypoint_reach_m, progress: bool = True,
-                start_speed: float = 0.0) -> list[dict[str, float | bool | None]]:
+                start_speed: float = 0.0, rollout: Callable | None = None,
+                padded_frames: int | None = None) -> list[dict[str, float | bool | None]]:
     """Each plan followed by the tracker from its frame 0, at rest or with `start_speed`
-    times the plan's velocity there (one compiled rollout: the plans are padded to the
-    longest by holding their last frame). Per plan: `time_up_s`
+    times the plan's velocity there (one compiled rollout: the plans are padded by holding
+    their last frame to `padded_frames`, by default the longest). Pass the same
+    `make_rollout(tracker, None)` and `padded_frames` for several plan sets to compile it
+    once. Per plan: `time_up_s`
     [s], `fell`, `up_at_execute` (up for min(execute_frames, plan) frames),
     `execute_error_m` (mean body error [m] over the frames before both execute_frames and
     any fall), `reached` (pelvis within reach_m [m] of the flag before any fall)."""
-    rollout = make_rollout(tracker, None)
+    rollout = rollout or make_rollout(tracker, None)
     key = jax.random.PRNGKey(0)  # unused without perturbation
-    longest = max(len(q) for q in plans)
+    longest = padded_frames or max(len(q) for q in plans)
+    if longest < max(len(q) for q in plans):
+        raise ValueError(f"padded_frames {longest} is shorter than the longest plan")
     rows = []
     for q, flag in zip(tqdm(plans, desc="tracking", disable=not progress), flags, strict=True):
         padded = hold_last(q, longest)
@@ -141,32 +148,12 @@ def jitter(plans: list[np.ndarray]) -> dict[str, float]:
                 [np.linalg.norm(np.diff(q[:, :3], 2, axis=0), axis=-1).mean() for q in plans]))}
 
 
-def planted_sliding(plans: list[np.ndarray]) -> dict[str, float]:
-    """Per foot, the median horizontal ankle speed [m/s] over the plans' stance frames
-    (`core.data.foot_contact.stance_phases`, pooled over plans; NaN without any)."""
-    motions = [Motion("plan", np.asarray(q, np.float64)) for q in plans]
-    out = {}
-    for name in FEET:
-        foot, _ = leg_of(name)
-        speeds = []
-        for motion in motions:
-            speed = horizontal_speed(motion.link_pos[:, foot], motion.fps)
-            speeds += [speed[s:e] for s, e in stance_phases(motion.link_pos[:, foot, 2], speed)]
-        out[f"{name}_planted_m_s"] = float(np.median(np.concatenate(speeds))) if speeds else np.nan
-    return out
-
-
 def with_pinned_feet(plans: list[np.ndarray], progress: bool = True) -> list[np.ndarray]:
-    """The plans with every stance foot's ankle held in place (legs re-solved by IK). Each
-    is pinned padded to the longest by holding its last frame (one compiled solve for all
-    lengths; the held frames only lengthen a stance the plan ends in) and cut back."""
-    longest = max(len(q) for q in plans)
-    out = []
-    for q in tqdm(plans, desc="pinning feet", disable=not progress):
-        padded = hold_last(q, longest)
-        pinned = pin_feet(Motion("plan", np.asarray(padded, np.float64))).q[: len(q)]
-        out.append(np.asarray(pinned, q.dtype))
-    return out
+    """The plans with every stance foot's ankle held in place (legs re-solved by IK,
+    `core.data.foot_contact.pin_feet_many`: each plan's own stances, one compiled solve)."""
+    pinned = pin_feet_many([Motion("plan", np.asarray(q, np.float64)) for q in plans],
+                           progress=progress)
+    return [q.astype(plan.dtype) for q, plan in zip(pinned, plans, strict=True)]
 
 
 def main() -> None:
@@ -188,6 +175,8 @@ def main() -> None:
                         default=[ActorConfig().plan_smoothing_frames],
                         help="ActorConfig.plan_smoothing_frames to plan with [frames]")
     parser.add_argument("--tracker", type=Path, nargs="+", default=[DEFAULT_DIR])
+    parser.add_argument("--planner", type=Path, nargs="+", default=[PLANNER_DIR],
+                        help="planner checkpoint directories, one plan set each")
     parser.add_argument("--pin-feet", action="store_true",
                         help="also track every plan set with its stance feet pinned")
     parser.add_argument("--start-speed", type=float, nargs="+", default=[0.0],
@@ -202,16 +191,17 @@ def main() -> None:
     begin = time.perf_counter()
     trackers = [load_tracker(directory) for directory in args.tracker]
     flags = waypoint_targets(args.plans, np.random.default_rng(args.seed))
-    planner = Planner.load()
+    planners = {directory: Planner.load(directory) for directory in args.planner}
     walk_jitter = jitter([load_library().motion("walk").q])
     print(f"the captured walk's second differences: "
           f"{walk_jitter['hinge_second_difference_rad']:.4f} rad (hinges), "
           f"{walk_jitter['root_second_difference_m']:.4f} m (pelvis)")
     plan_sets = {}
-    for ease, blend, ramp, smooth in itertools.product(args.path_ease, args.seam_blend,
-                                                       args.start_ramp, args.smooth):
-        name = f"ease {ease}, blend {blend}, ramp {ramp}" + (f", smooth {smooth:g}"
-                                                             if smooth > 0 else "")
+    for (directory, planner), ease, blend, ramp, smooth in itertools.product(
+            planners.items(), args.path_ease, args.seam_blend, args.start_ramp, args.smooth):
+        name = ((f"planner {directory}, " if len(planners) > 1 else "")
+                + f"ease {ease}, blend {blend}, ramp {ramp}"
+                + (f", smooth {smooth:g}" if smooth > 0 else ""))
         config = ActorConfig(path_ease_frames=ease, seam_blend_frames=blend,
                              start_ramp_frames=ramp, plan_smoothing_frames=smooth)
         sampled = [q[args.start_frame:] for q in
@@ -222,8 +212,9 @@ def main() -> None:
             variants.append((f"{name}, pinned feet", with_pinned_feet(sampled)))
         for label, plans in variants:
             lengths = [(len(q) - 1) / 30.0 for q in plans]
-            about = {"path_ease_frames": ease, "seam_blend_frames": blend,
-                     "start_ramp_frames": ramp, "plan_smoothing_frames": smooth,
+            about = {"planner": str(directory), "path_ease_frames": ease,
+                     "seam_blend_frames": blend, "start_ramp_frames": ramp,
+                     "plan_smoothing_frames": smooth,
                      "start_frame": args.start_frame,
                      "waypoints": not args.no_waypoint,
                      "pinned_feet": plans is not sampled, "mean_plan_s": float(np.mean(lengths)),
@@ -239,12 +230,16 @@ def main() -> None:
                   f"{about['hinge_second_difference_rad']:.4f} rad (hinges), "
                   f"{about['root_second_difference_m']:.4f} m (pelvis)", flush=True)
     results = {}
+    # One length for every plan set, so each tracker's rollout compiles once.
+    longest = max(len(q) for plans, _ in plan_sets.values() for q in plans)
     for directory, tracker in zip(args.tracker, trackers, strict=True):
+        rollout = make_rollout(tracker, None)
         for (set_name, (plans, _)), speed in itertools.product(plan_sets.items(),
                                                                args.start_speed):
             name = set_name if speed == 0.0 else f"{set_name}, start x{speed:g}"
             start = time.perf_counter()
-            rows = track_plans(tracker, plans, flags, start_speed=speed)
+            rows = track_plans(tracker, plans, flags, start_speed=speed, rollout=rollout,
+                               padded_frames=longest)
             s = {**summarise(rows), "seconds": time.perf_counter() - start,
                  "time_up_s": [r["time_up_s"] for r in rows]}
             if args.no_waypoint:

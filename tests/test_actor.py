@@ -12,7 +12,6 @@ import pytest
 
 from bench.tracker_plans import (
     jitter,
-    planted_sliding,
     standing_plans,
     summarise,
     track_plans,
@@ -30,6 +29,7 @@ from core.actor.targets import (
     smooth_plan,
     waypoint_request,
 )
+from core.data.foot_contact import planted_sliding
 from core.data.library import MotionLibrary
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
@@ -37,6 +37,7 @@ from core.rotations import heading_angle, yaw_quat
 from core.sim.assist import AssistConfig
 from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import load_tracker
+from core.skills.evaluate import make_rollout
 from core.skills.references import load_plans
 
 # Short plans and few DDIM steps: these tests check the loop, not the motion quality.
@@ -340,8 +341,9 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     assert len(plans[1]) > len(plans[0])  # sized to the flag's distance
     # A plan that stands still is followed to its end, reaching only a flag within 0.5 m.
     still = np.repeat(plans[0][:1], 40, axis=0)
+    rollout = make_rollout(actor.tracker, None)
     rows = track_plans(actor.tracker, [still, still, plans[1]],
-                       np.concatenate([flags, flags[1:]]), progress=False)
+                       np.concatenate([flags, flags[1:]]), progress=False, rollout=rollout)
     for row in rows[:2]:
         assert not row["fell"] and row["up_at_execute"] and row["execute_error_m"] < 0.05
         assert row["time_up_s"] == row["plan_s"] == 39 / 30
@@ -354,9 +356,14 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     assert summary["followed_to_end"] == 2 + (not walk["fell"])
     assert summary["flags_reached"] == 1 + walk["reached"]
     # Started with the plan's own velocity: a still plan's is zero, a walking one's is not.
+    # Padded further by the same rollout (as the bench does for several plan sets), each
+    # plan's rows are the same: what follows a plan's end is cut off.
     moving = track_plans(actor.tracker, [still, plans[1]], flags, progress=False,
-                         start_speed=1.0)
+                         start_speed=1.0, rollout=rollout, padded_frames=len(plans[1]) + 15)
     assert moving[0] == rows[0]
+    with pytest.raises(ValueError, match="shorter than the longest plan"):
+        track_plans(actor.tracker, [plans[1]], flags[:1], progress=False, rollout=rollout,
+                    padded_frames=len(plans[1]) - 1)
     assert moving[1]["execute_error_m"] != walk["execute_error_m"]
     # Without a waypoint: the plan of the same key for the instruction alone.
     free = standing_plans(actor, flags[:1], seed=3, progress=False, waypoints=False)
@@ -376,8 +383,10 @@ def test_plan_bench_started_in_a_walks_own_state_follows_it(library: MotionLibra
     plans = [np.asarray(clip.q[s: s + 91], np.float32) for s in (0, cycle // 8)]
     flags = np.zeros((2, 2), np.float32)
     tracker = load_tracker(checkpoints / "walk_specialist")
-    moving = track_plans(tracker, plans, flags, progress=False, start_speed=1.0)
-    resting = track_plans(tracker, plans, flags, progress=False)
+    rollout = make_rollout(tracker, None)
+    moving = track_plans(tracker, plans, flags, progress=False, start_speed=1.0,
+                         rollout=rollout)
+    resting = track_plans(tracker, plans, flags, progress=False, rollout=rollout)
     assert all(not row["fell"] for row in moving)  # 3 s, no fall
     assert all(row["fell"] and row["time_up_s"] < 1.5 for row in resting)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from core.data.corpus import (
     build_corpus,
     load_corpus,
 )
+from core.data.foot_contact import planted_sliding
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.rotations import heading_angle
@@ -53,6 +55,28 @@ def heading_change(q: np.ndarray) -> float:
 def test_deterministic(library: MotionLibrary, corpus: Corpus) -> None:
     assert build_corpus(library).content_hash() == corpus.content_hash()
     assert build_corpus(library, SMALL).content_hash() != corpus.content_hash()
+    # The hash docs/data.md gives for the default corpus on this library: options added
+    # since (pin_feet) leave the default's corpus as it was.
+    assert library.content_hash() == "7314ac99af3233ca"
+    assert corpus.content_hash() == "6521f6f6ae699271"
+
+
+def test_pinned_feet_corpus_keeps_pairs_and_plants_feet(library: MotionLibrary) -> None:
+    """--pin-feet: the same pairs, captions and root paths; only the legs change, and the
+    walking and turning pairs' stance ankles, which slide in the plain corpus, stay put."""
+    few = replace(SMALL, pair_instances=0, triple_sequences=6)  # singles mostly: pinning costs
+    plain = build_corpus(library, few)
+    pinned = build_corpus(library, replace(few, pin_feet=True))
+    assert pinned.content_hash() != plain.content_hash()
+    assert [p.record() for p in pinned.pairs] == [p.record() for p in plain.pairs]
+    for a, b in zip(plain.pairs, pinned.pairs, strict=True):
+        np.testing.assert_allclose(b.q[:, :21], a.q[:, :21], atol=1e-6)  # root, upper body
+    walking = [i for i, p in enumerate(plain.pairs) if set(p.concepts) & {"walk", *TURNING}]
+    assert len(walking) >= 8
+    before = planted_sliding([plain.pairs[i].q for i in walking])
+    after = planted_sliding([pinned.pairs[i].q for i in walking])
+    for foot in ("right_foot_planted_m_s", "left_foot_planted_m_s"):
+        assert after[foot] < 0.01 and before[foot] > 3 * after[foot], (before, after)
 
 
 def test_size_and_lengths(corpus: Corpus) -> None:

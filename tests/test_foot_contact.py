@@ -6,9 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.data.foot_contact import FEET, leg_of, pin_feet, pinned_ankle_path, stance_phases
+from core.data.foot_contact import (
+    FEET,
+    leg_of,
+    pin_feet,
+    pin_feet_many,
+    pinned_ankle_path,
+    planted_sliding,
+    stance_phases,
+)
 from core.data.library import MotionLibrary
-from core.data.motion import linear_velocity
+from core.data.motion import Motion, linear_velocity
 from core.rotations import quat_to_matrix
 from core.skills.references import build_bank
 
@@ -78,3 +86,17 @@ def test_a_training_bank_can_be_built_from_pinned_clips(library: MotionLibrary, 
     bank = build_bank(library, loop_seconds=3.0, names=("walk",), transform=pin_feet)
     np.testing.assert_allclose(np.asarray(bank.q), pinned.q, atol=1e-6)
     np.testing.assert_allclose(np.asarray(bank.links.pos), pinned.link_pos, atol=1e-5)
+
+
+def test_many_motions_are_pinned_each_on_its_own_stances(walk):
+    # Two pieces of the walk solved together, in chunks smaller than either (so across
+    # chunk and motion boundaries, with a padded last chunk), as pin_feet solves each alone.
+    captured, pinned = walk
+    piece = Motion("piece", captured.q[20:70])
+    together = pin_feet_many([captured, piece], chunk_frames=64, progress=False)
+    assert [len(q) for q in together] == [captured.num_frames, piece.num_frames]
+    np.testing.assert_allclose(together[0], pinned.q, atol=1e-5)
+    np.testing.assert_allclose(together[1], pin_feet(piece).q, atol=1e-5)
+    sliding = planted_sliding(together)
+    assert sliding["right_foot_planted_m_s"] < 0.01 < planted_sliding(
+        [captured.q])["right_foot_planted_m_s"]

@@ -377,12 +377,15 @@ def test_tiny_training_export_and_plan(library: MotionLibrary, encoder: TextEnco
     # first loss is that of a trained network, and its card says where it came from.
     fresh = read_log(run_dir)[0]["loss"]
     tuned_dir = tmp_path / "tuned"
-    train(replace(config, iterations=2, root_encoding="positions", path_weight=0.0), TINY,
-          tuned_dir, pairs=pairs, encoder=encoder, init_from=out, progress=False)
+    # (pin_feet picks the corpus when no pairs are given; here it only reaches the card.)
+    train(replace(config, iterations=2, root_encoding="positions", path_weight=0.0,
+                  pin_feet=True), TINY, tuned_dir, pairs=pairs, encoder=encoder, init_from=out,
+          progress=False)
     assert read_log(tuned_dir)[0]["loss"] < 0.8 * fresh
     export_checkpoint(tuned_dir, tmp_path / "tuned_export", curve_png=tmp_path / "c2.png")
     card = (tmp_path / "tuned_export" / "card.md").read_text()
     assert f"--init-from {out}" in card and "encoded as positions" in card
+    assert "--root-encoding positions --pin-feet" in card and "stance feet pinned" in card
     tuned = Planner.load(tmp_path / "tuned_export", encoder=encoder)
     assert tuned.root_encoding == "positions"
     plan = tuned.plan("a person walks forward", 60, key, ddim_steps=4, waypoint=target)

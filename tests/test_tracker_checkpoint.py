@@ -1,6 +1,6 @@
 """The committed trackers: checkpoints/tracker is to keep the simulated character on the walk
 clip for 2 s (mean body-position error under 8 cm, no fall; not yet), the walk specialist
-keeps it on the walk with planted feet for 10 s."""
+keeps it on the walk with planted feet for 10 s, the locomotion tracker on walker_forward."""
 
 from __future__ import annotations
 
@@ -22,11 +22,12 @@ FRAMES = 61  # 2 s at 30 fps after the first frame
 
 
 def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_error_m: float,
-                 transform: Callable[[Motion], Motion] | None = None) -> None:
-    """The tracker in `directory` follows `frames` frames of the walk (edited by `transform`)
+                 transform: Callable[[Motion], Motion] | None = None, clip: str = "walk"
+                 ) -> None:
+    """The tracker in `directory` follows `frames` frames of the clip (edited by `transform`)
     from its first frame: finite, no fall, mean body-position error under the bound [m]."""
     tracker = load_tracker(directory)
-    (q, qd, target), _ = reference(library, "walk", frames, transform)
+    (q, qd, target), _ = reference(library, clip, frames, transform)
     pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
     ref = np.asarray(target.links.pos[1:])
     error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (frames - 1,) mean over links
@@ -47,3 +48,11 @@ def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,
     """checkpoints/walk_specialist (session 16) keeps the character up for the whole 10 s of
     the walk with its stance feet pinned, from the clip's first frame."""
     assert_walks(checkpoints / "walk_specialist", library, 301, 0.1, pin_feet)
+
+
+def test_locomotion_tracker_walks_ten_seconds_of_walker_forward(checkpoints: Path,
+                                                                library: MotionLibrary):
+    """checkpoints/locomotion (session 19: the walk specialist continued on the 7 pinned
+    locomotion clips) keeps the character up for 10 s of walker_forward with its stance feet
+    pinned, from the clip's first frame (bench.tracker measured 0.173 m)."""
+    assert_walks(checkpoints / "locomotion", library, 301, 0.25, pin_feet, "walker_forward")

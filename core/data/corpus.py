@@ -28,6 +28,8 @@ a constant shift of a composition would only undo that for the other segments. T
 exceptions: held poses ("stand") are lowered onto the floor (the get-up clips end with the
 soles 2-3 cm up, which for seconds of standing would be a character floating in the air),
 and blend frames whose lerped pose dips below the floor are raised (`_lift_blends`).
+With `CorpusConfig.pin_feet` (`--pin-feet`) every finished pair then has its stance feet
+pinned by leg IK (`core.data.foot_contact`); pelvis, upper body and captions are unchanged.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from core.data import captions
+from core.data.foot_contact import pin_feet_many, planted_sliding
 from core.data.library import MIRROR_SUFFIX, MotionLibrary, default_cache_dir, load_library
 from core.data.motion import Motion
 from core.data.npz_cache import read_npz, write_npz
@@ -153,9 +156,18 @@ class CorpusConfig:
     phase_candidates: int = 3  # a matched start phase is drawn among this many best ones
     end_search_frames: int = 12  # a segment before a skill may end up to this much earlier
     lift_slope: float = 0.01  # [m / frame] how fast a blend's anti-penetration lift may vary
+    # Every finished pair with its stance feet pinned (core.data.foot_contact): captured
+    # stance feet slide, and so does a straightened walk's (the drift is undone about the
+    # first frame, which moves a foot planted metres away by centimetres per stance).
+    pin_feet: bool = False
 
     def key(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        """JSON of the fields; one added since version 2 enters only when set, so the
+        corpora (and hashes) of earlier configs stay what they were."""
+        fields = asdict(self)
+        if not self.pin_feet:
+            del fields["pin_feet"]
+        return json.dumps(fields, sort_keys=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -606,6 +618,9 @@ def build_corpus(library: MotionLibrary, config: CorpusConfig | None = None) -> 
                      [arity, s, j])
     lifted = _lift_blends(motions, [list(r["segment_starts"]) for r in records],
                           config.blend_frames, config.lift_slope)
+    if config.pin_feet:
+        lifted = pin_feet_many([Motion(f"pair_{i}", q.astype(np.float64))
+                                for i, q in enumerate(lifted)])
     pairs = tuple(CorpusPair(q=q.astype(np.float32), **r)
                   for q, r in zip(lifted, records, strict=True))
     return Corpus(pairs, config, library.content_hash())
@@ -653,6 +668,12 @@ def summary(corpus: Corpus) -> list[str]:
     frames = np.array([p.num_frames for p in corpus.pairs])
     lines.append(f"frames per pair: min {frames.min()}, mean {frames.mean():.1f}, "
                  f"max {frames.max()} ({frames.sum() / FPS / 3600:.2f} h in all)")
+    walks = planted_sliding([p.q for p in corpus.pairs if p.concepts == ("walk",)])
+    every = planted_sliding([p.q for p in corpus.pairs])
+    lines.append("planted ankles slide (median over stance frames, right / left): walk alone "
+                 f"{walks['right_foot_planted_m_s']:.3f} / {walks['left_foot_planted_m_s']:.3f}"
+                 f" m/s, all pairs {every['right_foot_planted_m_s']:.3f} / "
+                 f"{every['left_foot_planted_m_s']:.3f} m/s")
     lines.append("pairs per concept (alone / in a composition):")
     alone = Counter(p.concepts[0] for p in corpus.pairs if len(p.concepts) == 1)
     within = Counter(c for p in corpus.pairs if len(p.concepts) > 1 for c in set(p.concepts))
@@ -665,8 +686,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache-dir", type=Path, default=None)
     parser.add_argument("--rebuild", action="store_true", help="rebuild even if cached")
     parser.add_argument("--seed", type=int, default=CorpusConfig.seed)
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="pin every pair's stance feet (CorpusConfig.pin_feet)")
     args = parser.parse_args(argv)
-    config = CorpusConfig(seed=args.seed)
+    config = CorpusConfig(seed=args.seed, pin_feet=args.pin_feet)
     cached = corpus_path(args.cache_dir, config).exists() and not args.rebuild
     start = time.perf_counter()
     corpus = load_corpus(args.cache_dir, rebuild=args.rebuild, config=config)

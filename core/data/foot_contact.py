@@ -18,6 +18,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from core.character.kinematics import forward_kinematics
 from core.character.skeleton import SKELETON
@@ -63,6 +64,22 @@ def stance_phases(height: np.ndarray, speed: np.ndarray, config: PinConfig = Pin
 def horizontal_speed(path: np.ndarray, fps: float) -> np.ndarray:
     """(T,) [m/s] horizontal speed of a point's path (T, 3) [m] sampled at `fps`."""
     return np.linalg.norm(linear_velocity(path[:, :2], 1.0 / fps), axis=-1)
+
+
+def planted_sliding(qs: list[np.ndarray]) -> dict[str, float]:
+    """Per foot, the median horizontal ankle speed [m/s] over the stance frames
+    (`stance_phases`) of motions q (T_i, 35) at 30 fps, pooled; NaN without any:
+    `{"right_foot_planted_m_s": ..., "left_foot_planted_m_s": ...}`."""
+    motions = [Motion("q", np.asarray(q, np.float64)) for q in qs]
+    out = {}
+    for name in FEET:
+        foot, _ = leg_of(name)
+        speeds = []
+        for motion in motions:
+            speed = horizontal_speed(motion.link_pos[:, foot], motion.fps)
+            speeds += [speed[s:e] for s, e in stance_phases(motion.link_pos[:, foot, 2], speed)]
+        out[f"{name}_planted_m_s"] = float(np.median(np.concatenate(speeds))) if speeds else np.nan
+    return out
 
 
 def pinned_ankle_path(ankle: np.ndarray, fps: float, config: PinConfig = PinConfig()
@@ -123,3 +140,36 @@ def pin_feet(motion: Motion, config: PinConfig = PinConfig()) -> Motion:
                             jnp.asarray(quat_to_matrix(rot[:, foot]), jnp.float32), config)
         q = q.at[:, leg].set(hinges)
     return replace(motion, q=np.asarray(q, np.float64))
+
+
+def pin_feet_many(motions: list[Motion], config: PinConfig = PinConfig(),
+                  chunk_frames: int = 4096, progress: bool = True) -> list[np.ndarray]:
+    """`pin_feet` for many motions at once, e.g. every pair of the text-motion corpus: q
+    (T_i, 35) float32 per motion. Each motion's stances and ankle goals are found on its own
+    frames; the legs are then re-solved only on the frames a pin weighs on (elsewhere the
+    goal is the captured ankle and the solve would return the captured hinges), over all
+    motions together in chunks of `chunk_frames` (the solve is per frame), so it compiles
+    once per foot rather than once per length. Equal to `pin_feet` up to float32 rounding."""
+    lengths = [m.num_frames for m in motions]
+    q = np.concatenate([np.asarray(m.q, np.float32) for m in motions])
+    for name in FEET:
+        foot, leg = leg_of(name)
+        paths = [pinned_ankle_path(m.link_pos[:, foot], m.fps, config) for m in motions]
+        pinned = np.flatnonzero(np.concatenate([weight for _, weight in paths]) > 0)
+        if len(pinned) == 0:
+            continue
+        goal = np.concatenate([goal for goal, _ in paths])[pinned].astype(np.float32)
+        rot = np.concatenate([quat_to_matrix(m.link_rot[:, foot]) for m in motions]
+                             )[pinned].astype(np.float32)
+        # The last chunk is padded by repeating its last frame; those solutions are dropped.
+        padded = -(-len(pinned) // chunk_frames) * chunk_frames
+        q_in, goal, rot = (np.concatenate([a, np.repeat(a[-1:], padded - len(a), axis=0)])
+                           for a in (q[pinned], goal, rot))
+        hinges = [np.asarray(_solve_leg(jnp.asarray(q_in[s:s + chunk_frames]), foot,
+                                        leg.start, leg.stop,
+                                        jnp.asarray(goal[s:s + chunk_frames]),
+                                        jnp.asarray(rot[s:s + chunk_frames]), config))
+                  for s in tqdm(range(0, padded, chunk_frames), desc=f"pinning {name}",
+                                disable=not progress)]
+        q[pinned, leg] = np.concatenate(hinges)[:len(pinned)]
+    return np.split(q, np.cumsum(lengths)[:-1])

@@ -79,6 +79,7 @@ class TrainConfig:
     val_every: int = 250  # validation loss this often [iterations] (EMA weights)
     checkpoint_every: int = 100  # save resumable state this often [iterations]
     seed: int = 0
+    pin_feet: bool = False  # the corpus with its stance feet pinned (CorpusConfig.pin_feet)
 
 
 class PlannerData(NamedTuple):
@@ -309,11 +310,13 @@ def load_run(run_dir: Path, template: TrainState) -> TrainState | None:
     return TrainState(tree["params"], tree["ema"], tree["opt_state"], iteration, key)
 
 
-def corpus_pairs(val_pairs: int, seed: int) -> tuple[list, list, str]:
-    """(train pairs, validation pairs drawn from the test split, corpus hash)."""
-    from core.data.corpus import load_corpus
+def corpus_pairs(val_pairs: int, seed: int, pin_feet: bool = False
+                 ) -> tuple[list, list, str]:
+    """(train pairs, validation pairs drawn from the test split, corpus hash) of the
+    default corpus, or of the one with pinned stance feet."""
+    from core.data.corpus import CorpusConfig, load_corpus
 
-    corpus = load_corpus()
+    corpus = load_corpus(config=CorpusConfig(pin_feet=pin_feet))
     train = [(p.q, p.caption) for p in corpus.split("train")]
     test = corpus.split("test")
     pick = np.random.default_rng(seed).choice(len(test), min(val_pairs, len(test)),
@@ -338,7 +341,8 @@ def train(config: TrainConfig, model_config: DenoiserConfig, run_dir: Path, *,
     """
     schedule_config = schedule_config or ScheduleConfig()
     if pairs is None:
-        pairs, val_pairs, data_hash = corpus_pairs(config.val_pairs, config.seed)
+        pairs, val_pairs, data_hash = corpus_pairs(config.val_pairs, config.seed,
+                                                   config.pin_feet)
         cache_dir = cache_dir or default_cache_dir()
     encoder = encoder or TextEncoder()
     stats = run_feature_stats(run_dir, pairs, config.std_floor, config.root_encoding)
@@ -536,7 +540,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
     train_config = progress["train"]
     path_flag = (f" --root-encoding {train_config['root_encoding']}"
                  + (f" --path-weight {train_config['path_weight']:g}"
-                    if train_config.get("path_weight") else ""))
+                    if train_config.get("path_weight") else "")
+                 + (" --pin-feet" if train_config.get("pin_feet") else ""))
     card = [
         "# Diffusion planner checkpoint",
         "",
@@ -568,7 +573,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path, curve_png: Path = CURVE_PNG)
         + (f"; {(wall + sum(st['wall_seconds'] for st in info['lineage'])) / 3600:.2f} h "
            "with the stages before it" if info["lineage"] else ""),
         f"- Data: text-motion corpus {progress['data_hash']}, {progress['train_pairs']} train "
-        "pairs; features normalised by train-split statistics (in params.safetensors)",
+        "pairs" + (", stance feet pinned (`CorpusConfig.pin_feet`)"
+                   if train_config.get("pin_feet") else "")
+        + "; features normalised by train-split statistics (in params.safetensors)",
         f"- Network: {progress['params_count'] / 1e6:.2f} M parameters; latent "
         f"{model['latent']}, {model['layers']} blocks, {model['heads']} heads, MLP "
         f"{model['ff']}, {model['frames_per_token']} frames per token; "
@@ -599,6 +606,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="root x, y as per-frame steps or absolute positions (new runs)")
     parser.add_argument("--path-weight", type=float, default=TrainConfig.path_weight,
                         help="with steps: weight of the integrated root path loss (new runs)")
+    parser.add_argument("--pin-feet", action="store_true",
+                        help="train on the corpus with its stance feet pinned (new runs)")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="a planner checkpoint directory a new run starts from")
     parser.add_argument("--export", type=Path, default=None,
@@ -606,14 +615,16 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     weight = {} if args.root_weight is None else {"root_weight": args.root_weight}
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
-                     root_encoding=args.root_encoding, path_weight=args.path_weight, **weight)
+                     root_encoding=args.root_encoding, path_weight=args.path_weight,
+                     pin_feet=args.pin_feet, **weight)
     model_config = DenoiserConfig()
     schedule_config = ScheduleConfig()
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
         data = load_json(saved)
         # Runs saved before the root encoding was an option trained on positions.
-        saved_train = {"root_encoding": "positions", "path_weight": 0.0, **data["train"]}
+        saved_train = {"root_encoding": "positions", "path_weight": 0.0, "pin_feet": False,
+                       **data["train"]}
         config = replace(TrainConfig(**saved_train), iterations=args.iterations, **weight)
         model_config = DenoiserConfig(**data["model"])
         schedule_config = ScheduleConfig(**data["schedule"])

@@ -236,7 +236,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         if config.slow_start_share > 0.0:
             key, slow_key = jax.random.split(key)
             state, scale = slow_start(config, sim_config, sys, state, slow_key)
-        if config.slow_start_ramp > 0:
+        # Only slowed windows need re-timing: at rate 1 the slowed window is the window.
+        if config.slow_start_share > 0.0 and config.slow_start_ramp > 0:
             q, qd, ref = bank.slowed_window(start, config.window + 1, scale,
                                             config.slow_start_ramp)
         else:
