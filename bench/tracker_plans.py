@@ -92,8 +92,9 @@ def track_plans(tracker: LoadedTracker, plans: list[np.ndarray], flags: np.ndarr
     any fall), `reached` (pelvis within reach_m [m] of the flag before any fall)."""
     rollout = rollout or make_rollout(tracker, None)
     key = jax.random.PRNGKey(0)  # unused without perturbation
-    longest = padded_frames or max(len(q) for q in plans)
-    if longest < max(len(q) for q in plans):
+    plan_longest = max(len(q) for q in plans)
+    longest = padded_frames or plan_longest
+    if longest < plan_longest:
         raise ValueError(f"padded_frames {longest} is shorter than the longest plan")
     rows = []
     for q, flag in zip(tqdm(plans, desc="tracking", disable=not progress), flags, strict=True):
