@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
-	train-evaluator train-walk-specialist train-locomotion bench-tracker bench-planner bench-serving browser \
+	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
@@ -47,9 +47,10 @@ train-tracker: $(INSTALLED)
 # The walk specialist (checkpoints/walk_specialist/card.md, docs/tracker.md session 16): the
 # walk with pinned stance feet, 1.6 s windows; 150 iterations, then 60 more continued with a
 # learning-rate warm-up. About 40 min on 2 cores.
-SPECIALIST_RECIPE = --residual-on-feedforward --balance-feedback --feedback-on-current \
-	--pos-weight 0.2 --pose-weight 1 --learning-rate 0.0001 --lead-in 24 --window 48 \
-	--truncate-every 24 --replay-threshold 0.3 --pin-feet
+LONG_WINDOWS = --residual-on-feedforward --balance-feedback --feedback-on-current \
+	--pos-weight 0.2 --pose-weight 1 --lead-in 24 --window 48 --truncate-every 24 \
+	--replay-threshold 0.3
+SPECIALIST_RECIPE = $(LONG_WINDOWS) --learning-rate 0.0001 --pin-feet
 WALK_SPECIALIST = $(SPECIALIST_RECIPE) --clips walk
 train-walk-specialist: $(INSTALLED)
 	$(PY) -m core.skills.train $(WALK_SPECIALIST) --iterations 150 --run-dir runs/walk_specialist1 \
@@ -67,6 +68,14 @@ train-locomotion: $(INSTALLED)
 	$(PY) -m core.skills.train $(SPECIALIST_RECIPE) --clips $(LOCOMOTION_CLIPS) \
 		--iterations 625 --warmup 20 --init-from checkpoints/walk_specialist \
 		--run-dir runs/locomotion --export checkpoints/locomotion
+
+# The locomotion tracker tuned on the same clips as captured (checkpoints/locomotion_captured/
+# card.md, docs/tracker.md session 20): 350 more iterations at half the learning rate,
+# without --pin-feet. About 1 h on 2 cores.
+train-locomotion-captured: $(INSTALLED)
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) --iterations 975 --warmup 20 \
+		--init-from checkpoints/locomotion --run-dir runs/locomotion_captured \
+		--export checkpoints/locomotion_captured
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -5,8 +5,10 @@ The paper's waypoint task on the whole system (planner + tracker + simulation, a
 instruction "a person walks forward", and success when the simulated pelvis comes within
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
 and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint;
-`--path-ease N`, `--seam-blend N`, `--start-ramp N` and `--smooth S` plan with other
-`ActorConfig` settings.
+`--path-ease N`, `--seam-blend N`, `--start-ramp N`, `--smooth S` and
+`--standing-candidates K` plan with other `ActorConfig` settings. `--seed K` draws another
+set of flags and sampling keys (episode k samples with seed K + k), for a second look at a
+difference between trackers.
 Prints a table; with --json the last line is one JSON object.
 """
 
@@ -28,13 +30,14 @@ from core.sim.assist import AssistConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 
 INSTRUCTION = WAYPOINT_TEXT
-SEED = 0
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--targets", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="draws the targets and the sampling keys (0: the reported set)")
     parser.add_argument("--seconds", type=float, default=10.0, help="time allowed per target")
     parser.add_argument("--assist-force", type=float, default=0.0,
                         help="root assist force cap [N] (default 0: off; core/sim/assist.py)")
@@ -48,6 +51,9 @@ def main() -> None:
                         help="ActorConfig.start_ramp_frames [frames]")
     parser.add_argument("--smooth", type=float, default=ActorConfig().plan_smoothing_frames,
                         help="ActorConfig.plan_smoothing_frames [frames]")
+    parser.add_argument("--standing-candidates", type=int,
+                        default=ActorConfig().standing_plan_candidates,
+                        help="ActorConfig.standing_plan_candidates (core/actor/plan_choice.py)")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="tracker checkpoint directory (default: the committed one)")
     parser.add_argument("--planner", type=Path, default=PLANNER_DIR,
@@ -57,12 +63,13 @@ def main() -> None:
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
     config = ActorConfig(assist=assist, path_ease_frames=args.path_ease,
                          seam_blend_frames=args.seam_blend, start_ramp_frames=args.start_ramp,
-                         plan_smoothing_frames=args.smooth)
+                         plan_smoothing_frames=args.smooth,
+                         standing_plan_candidates=args.standing_candidates)
     actor = Actor(Planner.load(args.planner), load_tracker(args.tracker), config)
     actor.warm_up()
-    targets = waypoint_targets(args.targets, np.random.default_rng(SEED))
+    targets = waypoint_targets(args.targets, np.random.default_rng(args.seed))
     reached, frames, falls, wall = [], [], 0, []
-    for rollout in waypoint_episodes(actor, INSTRUCTION, args.seconds, targets, SEED):
+    for rollout in waypoint_episodes(actor, INSTRUCTION, args.seconds, targets, args.seed):
         hit = rollout.waypoints_reached[0]
         reached.append(hit is not None)
         if hit is not None:
@@ -73,6 +80,7 @@ def main() -> None:
         "waypoint_success_sim": float(np.mean(reached)),
         "targets": args.targets,
         "seconds_allowed": args.seconds,
+        "seed": args.seed,
         "median_seconds_to_reach": float(np.median(frames) / 30.0) if frames else None,
         "falls": int(falls),
         "generate_seconds_per_episode_median": float(np.median(wall)),
@@ -82,6 +90,7 @@ def main() -> None:
         "seam_blend_frames": config.seam_blend_frames,
         "start_ramp_frames": config.start_ramp_frames,
         "plan_smoothing_frames": config.plan_smoothing_frames,
+        "standing_plan_candidates": config.standing_plan_candidates,
         "tracker": str(args.tracker),
         "planner": str(args.planner),
         "bench_seconds": time.perf_counter() - start,

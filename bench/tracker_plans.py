@@ -47,6 +47,7 @@ import numpy as np
 from tqdm import tqdm
 
 from core.actor.actor import Actor, ActorConfig
+from core.actor.plan_choice import candidate_key
 from core.actor.session import first_plan_key, sample_plan
 from core.actor.targets import plan_targets
 from core.data.foot_contact import pin_feet_many, planted_sliding
@@ -61,14 +62,17 @@ from core.skills.evaluate import frames_up, make_rollout, time_up, tracking_summ
 
 
 def standing_plans(actor: Actor, flags: np.ndarray, seed: int, instruction: str = WAYPOINT_TEXT,
-                   progress: bool = True, waypoints: bool = True) -> list[np.ndarray]:
+                   progress: bool = True, waypoints: bool = True, candidate: int = 0
+                   ) -> list[np.ndarray]:
     """For each flag of flags (N, 2) [m], the plan q (T_k, 35) world [m, rad] that
     `generate(actor, instruction, ..., [flag], seed=seed + k)` starts with: from standing at
     the origin (its frame 0, the one-frame history), towards the flag (without
-    `waypoints`: the plan sampled with the same key and no flag)."""
+    `waypoints`: the plan sampled with the same key and no flag). `candidate` j > 0: the
+    j-th other plan a session choosing among standing plans samples there
+    (`core.actor.plan_choice`)."""
     history = np.asarray(humanoid_q(actor.standing()))[None]
     return [sample_plan(actor, instruction, history, flag if waypoints else None,
-                        first_plan_key(seed + k))[0]
+                        candidate_key(first_plan_key(seed + k), candidate))[0]
             for k, flag in enumerate(tqdm(flags, desc="plans", disable=not progress))]
 
 

@@ -35,6 +35,9 @@ def parse_settings(argv: list[str] | None) -> Settings:
                              "(default 0: off; not physical, docs/tracker.md)")
     parser.add_argument("--assist-torque", type=float,
                         help="root assist: cap on its torque [N m] (default 0)")
+    parser.add_argument("--standing-plan-candidates", type=int,
+                        help="POST /generate: plans sampled from standing to choose from by "
+                             "simulating each (default 1: no choice)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)

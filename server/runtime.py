@@ -44,7 +44,11 @@ def load_actor(settings: Settings, report: Report) -> Actor:
     if assist.enabled:
         report(f"root assist on: up to {assist.max_force:g} N and {assist.max_torque:g} N m "
                "on the pelvis (not physical)")
-    return Actor(planner, tracker, ActorConfig(assist=assist))
+    if settings.standing_plan_candidates > 1:
+        report(f"POST /generate chooses among {settings.standing_plan_candidates} plans from "
+               "standing")
+    return Actor(planner, tracker, ActorConfig(
+        assist=assist, standing_plan_candidates=settings.standing_plan_candidates))
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:

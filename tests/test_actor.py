@@ -6,10 +6,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bench.plan_choice import best_of
 from bench.tracker_plans import (
     jitter,
     standing_plans,
@@ -20,7 +22,8 @@ from bench.tracker_plans import (
 from core.actor.actor import Actor, ActorConfig
 from core.actor.collect_plans import collect_plans, save_plans
 from core.actor.offline import generate
-from core.actor.session import Session
+from core.actor.plan_choice import best_candidate, candidate_key, choose_plan, simulated_score
+from core.actor.session import Session, first_plan_key, sample_plan
 from core.actor.targets import (
     blend_seam,
     history_pace,
@@ -369,6 +372,77 @@ def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
     free = standing_plans(actor, flags[:1], seed=3, progress=False, waypoints=False)
     assert len(free[0]) == actor.config.plan_frames
     np.testing.assert_allclose(free[0][0], plans[0][0], atol=1e-6)  # from the same standing
+
+
+def test_plan_choice_takes_per_flag_the_plan_the_tracker_stays_up_on_longest():
+    """bench.plan_choice: flag by flag, the candidate with the longest time up, ties to the
+    lower error; its summary counts the chosen rows only."""
+    def row(up: float, error: float, reached: bool = False) -> dict:
+        return {"time_up_s": up, "fell": up < 2.0, "up_at_execute": up >= 2.0,
+                "execute_error_m": error, "reached": reached, "plan_s": 2.0}
+
+    first = [row(1.0, 0.1), row(2.0, 0.3), row(1.5, 0.2, True)]
+    second = [row(1.4, 0.5), row(2.0, 0.2), row(0.5, 0.1)]
+    chosen = best_of([first, second])
+    assert chosen == [second[0], second[1], first[2]]
+    best = summarise(chosen)
+    assert best["mean_time_up_s"] == pytest.approx((1.4 + 2.0 + 1.5) / 3)
+    assert best["up_at_execute"] == 1 and best["flags_reached"] == 1
+    assert best_of([first]) == first
+    with pytest.raises(ValueError):
+        best_of([first, second[:2]])  # every candidate set has one row per flag
+
+
+def test_choosing_among_plans_keeps_the_one_the_tracker_stays_up_on(actor: Actor):
+    """core.actor.plan_choice: a plan whose head is 1 m above the character's is a fall from
+    the first frame (the rollout stops after `fall_frames`); a still one is followed for
+    all its executed frames, and is chosen. One candidate is taken as sampled."""
+    state = actor.standing()
+    still = np.repeat(np.asarray(humanoid_q(state))[None], 30, axis=0)
+    raised = still.copy()
+    raised[1:, 2] += 1.0
+    scores = [simulated_score(actor, state, q, 1) for q in (raised, still)]
+    assert scores[0][0] == actor.config.fall_frames and scores[0][1] > 0.9
+    assert scores[1][0] == actor.config.execute_frames and scores[1][1] < 0.05
+    assert best_candidate([(20, 0.3), (20, 0.1), (15, 0.0)]) == 1
+
+    keys = []
+
+    def sample(key: jax.Array) -> tuple[np.ndarray, int]:
+        keys.append(key)
+        return (raised, still)[len(keys) - 1], len(keys) - 1
+
+    q, tag, chosen = choose_plan(actor, state, 1, sample, jax.random.PRNGKey(7), 2)
+    assert (chosen, tag) == (1, 1) and q is still
+    np.testing.assert_array_equal(keys[0], jax.random.PRNGKey(7))  # candidate 0: the key
+    keys.clear()
+    assert choose_plan(actor, state, 1, sample, jax.random.PRNGKey(7), 1)[2] == 0
+
+
+def test_a_session_from_standing_executes_the_candidate_the_tracker_stays_up_on(actor: Actor):
+    """Session(standing_candidates=3): the first plan, from standing, is the best of the
+    three plans sampled with `candidate_key` by the tracker's own rollouts from the standing
+    state; plans that continue a history are sampled once."""
+    made = []
+    session = Session(actor, seed=4, instruction=WAYPOINT_TEXT, on_plan=made.append,
+                      standing_candidates=3)
+    session.set_waypoints([(2.0, 1.0)])
+    frames = []
+    while len(frames) < 45:
+        frames += session.advance(45 - len(frames))
+    assert len(made) >= 2
+    for plan in made:
+        assert plan.candidates == (3 if plan.history_frames == 1 else 1)
+    events = [e for f in frames for e in f.events if e["type"] == "plan"]
+    assert events[0]["candidates"] == 3 and "candidates" not in events[1]
+    history = np.asarray(humanoid_q(actor.standing()))[None]
+    plans = [sample_plan(actor, WAYPOINT_TEXT, history, np.array([2.0, 1.0]),
+                         candidate_key(first_plan_key(4), j))[0] for j in range(3)]
+    scores = [simulated_score(actor, actor.standing(), q, 1) for q in plans]
+    assert made[0].candidate == best_candidate(scores) == events[0]["candidate"]
+    np.testing.assert_allclose(made[0].q, plans[made[0].candidate], atol=1e-6)
+    with pytest.raises(ValueError, match="standing_candidates"):
+        Session(actor, standing_candidates=0)
 
 
 def test_plan_bench_started_in_a_walks_own_state_follows_it(library: MotionLibrary,

@@ -279,7 +279,7 @@ def test_limits_name_the_configured_bounds() -> None:
         limits.waypoints([(0.0, 3.5)])
 
 
-def test_the_root_assist_is_off_unless_asked_for(checkpoints) -> None:
+def test_the_root_assist_and_the_plan_choice_are_off_unless_asked_for(checkpoints) -> None:
     assert parse_settings([]).assist_force == 0.0
     settings = parse_settings(["--assist-force", "100", "--assist-torque", "50",
                                "--max-sessions", "1"])
@@ -289,5 +289,14 @@ def test_the_root_assist_is_off_unless_asked_for(checkpoints) -> None:
                        lines.append)
     assert actor.config.assist == AssistConfig(max_force=100.0, max_torque=50.0)
     assert any("not physical" in line for line in lines)
+    assert actor.config.standing_plan_candidates == 1
+    chooser = load_actor(settings.model_copy(update={
+        "planner_dir": checkpoints / "planner", "tracker_dir": checkpoints / "tracker",
+        "standing_plan_candidates": parse_settings(
+            ["--standing-plan-candidates", "3"]).standing_plan_candidates}), lines.append)
+    assert chooser.config.standing_plan_candidates == 3
+    assert any("among 3 plans" in line for line in lines)
+    with pytest.raises(ValidationError, match="standing_plan_candidates"):
+        parse_settings(["--standing-plan-candidates", "0"])
     with pytest.raises(ValidationError, match="assist_force"):
         parse_settings(["--assist-force", "-1"])

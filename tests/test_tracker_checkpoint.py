@@ -1,6 +1,7 @@
 """The committed trackers: checkpoints/tracker is to keep the simulated character on the walk
 clip for 2 s (mean body-position error under 8 cm, no fall; not yet), the walk specialist
-keeps it on the walk with planted feet for 10 s, the locomotion tracker on walker_forward."""
+keeps it on the walk with planted feet for 10 s, the locomotion tracker on walker_forward,
+and the locomotion tracker tuned on the clips as captured on a captured turn."""
 
 from __future__ import annotations
 
@@ -56,3 +57,13 @@ def test_locomotion_tracker_walks_ten_seconds_of_walker_forward(checkpoints: Pat
     locomotion clips) keeps the character up for 10 s of walker_forward with its stance feet
     pinned, from the clip's first frame (bench.tracker measured 0.173 m)."""
     assert_walks(checkpoints / "locomotion", library, 301, 0.25, pin_feet, "walker_forward")
+
+
+def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_seconds(
+        checkpoints: Path, library: MotionLibrary):
+    """checkpoints/locomotion_captured (session 20: the locomotion tracker tuned on the 7
+    locomotion clips as captured) keeps the character up for 10 s of walker_turn_right1 as
+    captured, feet sliding and all, from the clip's first frame (bench.tracker measured
+    0.130 m)."""
+    assert_walks(checkpoints / "locomotion_captured", library, 301, 0.2, None,
+                 "walker_turn_right1")

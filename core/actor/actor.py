@@ -77,6 +77,11 @@ class ActorConfig:
     # (core.actor.targets.smooth_plan; 0: the plan as sampled): the planner's frames jitter
     # from one to the next, and the tracker's targets take velocities by finite differences.
     plan_smoothing_frames: float = 0.0
+    # Plans sampled from standing (an episode's first, and every plan after a reset) in
+    # offline generation (core.actor.offline.generate, POST /generate), of which the one
+    # the tracker stays up on longest over its executed frames is kept
+    # (core.actor.plan_choice; 1: the first, no simulation). Live sessions do not choose.
+    standing_plan_candidates: int = 1
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset

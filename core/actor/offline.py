@@ -50,9 +50,10 @@ def generate(actor: Actor, instruction: str, seconds: float,
 
     # One planner thread: the next plan is sampled while the frames before it simulate.
     with ThreadPoolExecutor(1, thread_name_prefix="generate-planner") as pool:
-        return _generate(Session(actor, seed=seed, instruction=instruction,
-                                 planner_pool=pool, on_plan=record),
-                         plans, seconds, waypoints, start)
+        session = Session(actor, seed=seed, instruction=instruction, planner_pool=pool,
+                          on_plan=record,
+                          standing_candidates=actor.config.standing_plan_candidates)
+        return _generate(session, plans, seconds, waypoints, start)
 
 
 def waypoint_episodes(actor: Actor, instruction: str, seconds: float, targets: np.ndarray,

@@ -23,7 +23,9 @@ Flags are followed in order: the current flag is inpainted as the plan's waypoin
 x, y of its last 25% of frames), and the next flag becomes the target once the pelvis is
 within `waypoint_reach_m` of it. Falls (the head more than 0.5 m below the plan's head for
 `fall_frames` frames in a row, `core.sim.falls`) and non-finite states reset the character
-to standing where it was, facing where it faced; the session goes on and reports it.
+to standing where it was, facing where it faced; the session goes on and reports it. An
+offline session can sample several plans from standing and execute the one the tracker
+stays up on longest (`standing_candidates`, `core.actor.plan_choice`).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import jax
 import numpy as np
 
 from core.actor.actor import Actor
+from core.actor.plan_choice import choose_plan
 from core.actor.targets import (
     blend_seam,
     frame_at,
@@ -69,6 +72,8 @@ class PlanResult:
     seconds: float  # wall time of sampling
     flag_index: int | None  # the flag it heads for, if any
     waypoint_xy: np.ndarray | None  # (2,) world [m] where it was inpainted to end
+    candidates: int = 1  # plans sampled to choose it from (core.actor.plan_choice)
+    candidate: int = 0  # which of them it is
 
 
 @dataclass
@@ -121,9 +126,17 @@ class Session:
 
     def __init__(self, actor: Actor, seed: int = 0, instruction: str = DEFAULT_INSTRUCTION,
                  planner_pool: ThreadPoolExecutor | None = None,
-                 on_plan: Callable[[PlanResult], None] | None = None) -> None:
-        """on_plan: called (in the stepping thread) with every plan as it takes over."""
+                 on_plan: Callable[[PlanResult], None] | None = None,
+                 standing_candidates: int = 1) -> None:
+        """on_plan: called (in the stepping thread) with every plan as it takes over.
+        standing_candidates: plans sampled from standing (the first plan and every plan
+        after a reset), of which the one the tracker stays up on longest is executed
+        (`core.actor.plan_choice`; 1: no choice). For offline sessions: a live character
+        would stand until all of them are sampled and simulated."""
+        if standing_candidates < 1:
+            raise ValueError(f"standing_candidates must be >= 1, not {standing_candidates}")
         self.actor = actor
+        self._standing_candidates = standing_candidates
         self._on_plan = on_plan
         self.config = actor.config
         self._pool = planner_pool
@@ -281,7 +294,7 @@ class Session:
         flag = self.current_flag
         args = (self.instruction, history, flag,
                 None if flag is None else self.waypoints[flag], key, self._generation,
-                self.frame_index)
+                self.frame_index, self.state)
         self._pending_generation = self._generation
         self._event("planning", reason=reason)
         if isinstance(self._pending, Future):
@@ -295,11 +308,15 @@ class Session:
 
     def _sample(self, instruction: str, history: np.ndarray, flag: int | None,
                 flag_xy: np.ndarray | None, key: jax.Array, generation: int,
-                requested_at: int) -> PlanResult:
+                requested_at: int, state: Any) -> PlanResult:
         start = time.perf_counter()
-        q, waypoint_world = sample_plan(self.actor, instruction, history, flag_xy, key)
+        standing = len(history) == 1 and not self.actor.has_box(state)
+        count = self._standing_candidates if standing else 1
+        q, waypoint_world, chosen = choose_plan(
+            self.actor, state, len(history),
+            lambda k: sample_plan(self.actor, instruction, history, flag_xy, k), key, count)
         return PlanResult(q, plan_targets(q), len(history), requested_at, generation,
-                          time.perf_counter() - start, flag, waypoint_world)
+                          time.perf_counter() - start, flag, waypoint_world, count, chosen)
 
     def _join_plan(self, wait: bool = False) -> None:
         pending = self._pending
@@ -320,8 +337,10 @@ class Session:
         self.plans_made += 1
         if self._on_plan is not None:
             self._on_plan(result)
+        choice = ({} if result.candidates == 1 else
+                  {"candidate": result.candidate, "candidates": result.candidates})
         self._event("plan", seconds=round(result.seconds, 4), frames=len(result.q),
-                    instruction=self.instruction, flag=result.flag_index)
+                    instruction=self.instruction, flag=result.flag_index, **choice)
 
     def _switch_frame(self) -> int:
         """The frame of the current plan at which the next one takes over."""
