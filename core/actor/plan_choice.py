@@ -19,6 +19,7 @@ import numpy as np
 
 from core.actor.actor import Actor
 from core.actor.targets import plan_targets
+from core.skills.evaluate import tracking_summary
 
 # sample(key) -> (plan q (T, 35) world [m, rad], anything returned with it)
 Sampler = Callable[[jax.Array], tuple[np.ndarray, Any]]
@@ -41,8 +42,8 @@ def simulated_score(actor: Actor, state: Any, q: np.ndarray, history_frames: int
                          history_frames + actor.chunk_frames))
     targets = jax.tree.map(lambda x: x[rows], plan_targets(q))
     _, _, pos, _ = actor.rollout(state, targets, 0, None)
-    reference = np.asarray(targets.links.pos[: len(pos)])
-    return len(pos), float(np.linalg.norm(pos - reference, axis=-1).mean())
+    summary = tracking_summary(pos, np.asarray(targets.links.pos[: len(pos)]))
+    return len(pos), summary["mean_error_m"]
 
 
 def best_candidate(scores: list[tuple[float, float]]) -> int:
