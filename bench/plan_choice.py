@@ -13,9 +13,11 @@ there (`core.actor.plan_choice`; candidate 0 is `bench.tracker_plans`' plan, the
 session samples without a choice), and the tracker follows each from rest to its end as
 `bench.tracker_plans` does. Reported: each candidate set's summary, and the summary of the
 best candidate per flag (longest time up; ties to the lower error over the first 2 s). The
-choice is made with hindsight on the very rollout it scores: an upper bound on what a
-session that simulates K candidates before executing one would gain from standing, for K
-plans and K rollouts per choice instead of one.
+choice is made with hindsight on the very rollout it scores: an upper bound on the time
+up a session that simulates K candidates before executing one would gain from standing,
+for K plans and K rollouts per choice instead of one. (A session heading for a flag ranks
+its candidates by progress towards the flag instead, `core.actor.plan_choice.choice_key`,
+which `bench.actor --standing-candidates K` measures.)
 Prints a table; with --json the last line is one JSON object.
 """
 

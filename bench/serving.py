@@ -12,7 +12,9 @@ is one JSON object:
 - fps_1_session, fps_4_sessions_min: frames received per second with one live socket, and
   the slowest of four at once;
 - generate_6s_seconds: wall time of POST /generate for 6 s of motion, the median of
-  GENERATE_SEEDS requests (seeds differ, so do the motions; all of them are listed);
+  GENERATE_SEEDS requests (seeds differ, so do the motions; all of them are listed), with
+  the server's plan choice (generate_plan_candidates plans from standing);
+  generate_6s_seconds_one_plan: the same requests asking for one plan (no choice);
 - bad_inputs_tried / bad_inputs_crashed: malformed and out-of-range REST bodies and
   websocket messages sent while another socket streams; "crashed" counts any that did not
   get a 4xx / error message, stopped the other stream, or took the server down.
@@ -197,14 +199,17 @@ async def bad_inputs(base: str, url: str) -> tuple[int, int, list[str]]:
     return tried, len(failures), failures
 
 
-async def generate_seconds(base: str) -> list[float]:
-    """Wall time of POST /generate for 6 s of "a person walks forward", once per seed."""
+async def generate_seconds(base: str, plan_candidates: int | None = None) -> list[float]:
+    """Wall time of POST /generate for 6 s of "a person walks forward", once per seed, with
+    the server's plan choice (plan_candidates None) or the given one."""
     times = []
     async with httpx.AsyncClient(base_url=base, timeout=600) as http:
         for seed in GENERATE_SEEDS:
             start = time.perf_counter()
-            reply = await http.post("/generate", json={"instruction": "a person walks forward",
-                                                       "seconds": 6.0, "seed": seed})
+            body = {"instruction": "a person walks forward", "seconds": 6.0, "seed": seed}
+            if plan_candidates is not None:
+                body["plan_candidates"] = plan_candidates
+            reply = await http.post("/generate", json=body)
             reply.raise_for_status()
             times.append(time.perf_counter() - start)
     return times
@@ -231,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             fps_4 = asyncio.run(stream_rates(url, 4, args.window))
             wait_sessions_closed(base)
             generate_s = asyncio.run(generate_seconds(base))
+            generate_one_s = asyncio.run(generate_seconds(base, plan_candidates=1))
             tried, crashed, failures = asyncio.run(bad_inputs(base, url))
             alive = server.poll() is None and httpx.get(base + "/health").status_code == 200
         finally:
@@ -251,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         "fps_4_sessions": [round(f, 2) for f in fps_4],
         "generate_6s_seconds": round(float(np.median(generate_s)), 3),
         "generate_6s_seconds_all": [round(t, 3) for t in generate_s],
+        "generate_plan_candidates": info["settings"]["standing_plan_candidates"],
+        "generate_6s_seconds_one_plan": round(float(np.median(generate_one_s)), 3),
         "bad_inputs_tried": tried,
         "bad_inputs_crashed": crashed + (0 if alive else 1),
         "server_start_s": round(start_s, 1),
@@ -259,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"{'measure':<34}{'value':>10}")
     for key in ("first_pose_s_p50", "first_pose_s_p95", "fps_1_session", "fps_4_sessions_min",
-                "generate_6s_seconds", "server_start_s"):
+                "generate_6s_seconds", "generate_6s_seconds_one_plan", "server_start_s"):
         print(f"{key:<34}{result[key]:>10}")
     print(f"\nbad inputs: {tried} tried, {result['bad_inputs_crashed']} crashed")
     for failure in failures:

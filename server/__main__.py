@@ -36,8 +36,11 @@ def parse_settings(argv: list[str] | None) -> Settings:
     parser.add_argument("--assist-torque", type=float,
                         help="root assist: cap on its torque [N m] (default 0)")
     parser.add_argument("--standing-plan-candidates", type=int,
-                        help="POST /generate: plans sampled from standing to choose from by "
-                             "simulating each (default 1: no choice)")
+                        help="POST /generate: plans sampled from standing to choose from "
+                             "by simulating each (default 4; 1: no choice)")
+    parser.add_argument("--continuation-plan-candidates", type=int,
+                        help="POST /generate: the same where a plan continues the last "
+                             "(default 1)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)

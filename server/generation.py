@@ -70,7 +70,8 @@ class Generator:
     def _generate(self, request: GenerateRequest, submitted: float) -> GenerateResponse:
         queued = time.perf_counter() - submitted
         rollout = generate(self.actor, request.instruction, request.seconds,
-                           request.waypoints, request.seed)
+                           request.waypoints, request.seed,
+                           standing_candidates=request.plan_candidates)
         return response(request, rollout, self.actor.config.waypoint_reach_m, queued)
 
 
@@ -83,7 +84,8 @@ def response(request: GenerateRequest, rollout: Rollout, reach_m: float,
         t=np.round(np.arange(frames) / FPS, DECIMALS).tolist(),
         root=RootTrack(pos=rounded(rollout.q[:, :3]), rot=rounded(rollout.q[:, 3:7])),
         link_pos=rounded(rollout.link_pos), link_rot=rounded(rollout.link_rot))
-    plans = [PlanInfo(start_frame=p["start_frame"], seconds=p["seconds"], q=rounded(p["q"]))
+    plans = [PlanInfo(start_frame=p["start_frame"], seconds=p["seconds"], q=rounded(p["q"]),
+                      candidates=p["candidates"], candidate=p["candidate"])
              for p in rollout.plans]
     outcomes = []
     for i, point in enumerate(request.waypoints or []):

@@ -44,11 +44,13 @@ def load_actor(settings: Settings, report: Report) -> Actor:
     if assist.enabled:
         report(f"root assist on: up to {assist.max_force:g} N and {assist.max_torque:g} N m "
                "on the pelvis (not physical)")
-    if settings.standing_plan_candidates > 1:
-        report(f"POST /generate chooses among {settings.standing_plan_candidates} plans from "
-               "standing")
+    for count, where in ((settings.standing_plan_candidates, "from standing"),
+                         (settings.continuation_plan_candidates, "where a plan continues")):
+        if count > 1:
+            report(f"POST /generate chooses among {count} plans {where}")
     return Actor(planner, tracker, ActorConfig(
-        assist=assist, standing_plan_candidates=settings.standing_plan_candidates))
+        assist=assist, standing_plan_candidates=settings.standing_plan_candidates,
+        continuation_plan_candidates=settings.continuation_plan_candidates))
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:

@@ -95,6 +95,10 @@ class GenerateRequest(BaseModel):
                                                             "in order")
     seconds: Finite = Field(6.0, description="length of the motion [s]")
     seed: int = Field(0, ge=0, le=2**31 - 1, strict=True, description="random seed")
+    plan_candidates: int | None = Field(
+        None, ge=1, le=8, strict=True, description="plans sampled whenever the character "
+        "starts from standing, of which the one the tracker does best on is executed (1: no "
+        "choice, fastest; null: the server's standing_plan_candidates)")
 
     def checked(self, limits: Limits) -> GenerateRequest:
         """This request with the instruction stripped; raises InputError on a bad value."""
@@ -129,6 +133,8 @@ class PlanInfo(BaseModel):
     seconds: float = Field(description="wall time spent sampling it [s]")
     q: list[list[float]] = Field(description="(N, 35) planned q: root pos (3) [m], root wxyz "
                                              "(4), 28 hinge angles [rad], world frame")
+    candidates: int = Field(1, description="plans sampled to choose it from")
+    candidate: int = Field(0, description="its index among them")
 
 
 class WaypointOutcome(BaseModel):

@@ -42,9 +42,13 @@ class Settings(BaseSettings):
     assist_torque: float = Field(0.0, ge=0, description="root assist: cap on its torque [N m] "
                                  "(0: none)")
     standing_plan_candidates: int = Field(
-        1, ge=1, le=8, description="POST /generate: plans sampled from standing (the first, "
-        "and after every fall), of which the one the tracker stays up on longest is executed "
-        "(core/actor/plan_choice.py; 1: no choice; each more costs a plan and a 2 s rollout)")
+        4, ge=1, le=8, description="POST /generate: plans sampled from standing (the first, "
+        "and after every fall), of which the one the tracker does best on is executed "
+        "(core/actor/plan_choice.py; 1: no choice; each more costs a plan and a 2 s rollout; "
+        "a request's plan_candidates overrides it)")
+    continuation_plan_candidates: int = Field(
+        1, ge=1, le=8, description="POST /generate: the same for the plans that continue the "
+        "last at its switch frame, scored from the state it is simulated ahead to")
     max_instruction_chars: int = Field(300, ge=1, description="longest instruction [characters]")
     max_waypoints: int = Field(16, ge=1, description="most flags per request or session")
     max_seconds: float = Field(30.0, gt=0, description="longest POST /generate motion [s]")

@@ -30,7 +30,8 @@ def checkpoints() -> Path:
 def server_actor():
     """The Actor the server tests share: the checkpoints the server would load (settings:
     INSACTOR_PLANNER_DIR / INSACTOR_TRACKER_DIR or checkpoints/), with 4 DDIM steps per
-    plan instead of 20 so that tests plan quickly; compiled once (persistent JAX cache)."""
+    plan instead of 20 so that tests plan quickly, choosing plans from standing as the
+    server's settings say; compiled once (persistent JAX cache)."""
     from core.actor.actor import Actor, ActorConfig
     from core.planner.planner import Planner
     from core.skills.checkpoint import load_tracker
@@ -46,6 +47,7 @@ def server_actor():
                     "INSACTOR_TRACKER_DIR at one")
     configure_jax_cache(settings)
     actor = Actor(Planner.load(settings.planner_dir), load_tracker(settings.tracker_dir),
-                  ActorConfig(ddim_steps=4))
+                  ActorConfig(ddim_steps=4,
+                              standing_plan_candidates=settings.standing_plan_candidates))
     actor.warm_up()
     return actor

@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bench.actor import falls_in_plans
+from bench.choice_rules import summarise as summarise_rules
 from bench.plan_choice import best_of
 from bench.tracker_plans import (
     jitter,
@@ -21,8 +23,16 @@ from bench.tracker_plans import (
 )
 from core.actor.actor import Actor, ActorConfig
 from core.actor.collect_plans import collect_plans, save_plans
-from core.actor.offline import generate
-from core.actor.plan_choice import best_candidate, candidate_key, choose_plan, simulated_score
+from core.actor.offline import Rollout, generate
+from core.actor.plan_choice import (
+    Score,
+    best_candidate,
+    candidate_key,
+    choice_key,
+    choose_plan,
+    executed_rows,
+    simulated_score,
+)
 from core.actor.session import Session, first_plan_key, sample_plan
 from core.actor.targets import (
     blend_seam,
@@ -393,17 +403,73 @@ def test_plan_choice_takes_per_flag_the_plan_the_tracker_stays_up_on_longest():
         best_of([first, second[:2]])  # every candidate set has one row per flag
 
 
-def test_choosing_among_plans_keeps_the_one_the_tracker_stays_up_on(actor: Actor):
+def test_the_rule_bench_scores_the_candidate_each_rule_picks():
+    """bench.choice_rules: per rule, the means of the picked candidates' scores; the
+    session's rule takes a followed plan over a fall that ends nearer the flag."""
+    decisions = [{"standing": True, "scores": [Score(10, 20, 0.5, 0.1), Score(20, 20, 0.6, 0.2),
+                                              Score(15, 20, 0.2, 0.9)],
+                  "plan_progress": [1.0, 2.0, 3.0]},
+                 {"standing": True, "scores": [Score(20, 20, 0.3, 0.4), Score(20, 20, 0.1, 0.0),
+                                              Score(5, 20, 0.4, -0.1)],
+                  "plan_progress": [1.0, 2.0, 3.0]}]
+    summary = summarise_rules(decisions)
+    assert summary["progress only"]["plan_progress_m_mean"] == pytest.approx(2.0)  # 3, 1
+    assert summary["candidate 0 (no choice)"]["progress_m_mean"] == pytest.approx(0.25)
+    assert summary["up longest, then error (session 20)"]["progress_m_mean"] == pytest.approx(0.1)
+    session_rule = summary["followed, then progress (the session's)"]
+    assert session_rule["progress_m_mean"] == pytest.approx(0.3)
+    assert session_rule["followed_fraction"] == 1.0
+    assert summary["progress only"]["progress_m_mean"] == pytest.approx(0.65)
+    assert summary["progress only"]["followed_fraction"] == 0.5
+
+
+def test_the_waypoint_bench_counts_each_fall_in_the_plan_it_came_in():
+    """bench.actor: a fall belongs to the last plan that took over before it, from standing
+    (one history frame) or continuing a history."""
+    def plan(start: int, history: int) -> dict:
+        return {"start_frame": start, "history_frames": history}
+
+    events = [{"type": "fell", "frame": 40}, {"type": "plan", "frame": 41},
+              {"type": "fell", "frame": 130}, {"type": "fell", "frame": 200}]
+    rollout = Rollout(np.zeros((1, 35)), np.zeros((1, 13, 3)), np.zeros((1, 13, 4)),
+                      [plan(0, 1), plan(40, 1), plan(85, 10), plan(130, 1), plan(175, 10)],
+                      [None], events)
+    assert falls_in_plans(rollout) == ["standing", "continuing", "continuing"]
+
+
+def test_choosing_among_plans_keeps_the_one_the_tracker_does_best_on(actor: Actor):
     """core.actor.plan_choice: a plan whose head is 1 m above the character's is a fall from
     the first frame (the rollout stops after `fall_frames`); a still one is followed for
-    all its executed frames, and is chosen. One candidate is taken as sampled."""
+    all its executed frames, and is chosen, with or without a flag. Progress is how much
+    nearer the flag the pelvis ends. One candidate is taken as sampled. Taken over later,
+    fewer rows are scored."""
     state = actor.standing()
     still = np.repeat(np.asarray(humanoid_q(state))[None], 30, axis=0)
     raised = still.copy()
     raised[1:, 2] += 1.0
-    scores = [simulated_score(actor, state, q, 1) for q in (raised, still)]
-    assert scores[0][0] == actor.config.fall_frames and scores[0][1] > 0.9
-    assert scores[1][0] == actor.config.execute_frames and scores[1][1] < 0.05
+    fall, stand = (simulated_score(actor, state, q, 1) for q in (raised, still))
+    assert fall.frames_up == actor.config.fall_frames and not fall.followed
+    assert fall.error_m > 0.9 and fall.progress_m == 0.0  # no flag: no progress
+    assert stand.frames_up == stand.frames == actor.config.execute_frames and stand.followed
+    assert stand.error_m < 0.05
+    # A flag 5 m away: progress is its distance from the start less that from where the
+    # pelvis ends after the fall; standing still, the pelvis only sways.
+    flag = np.array([3.0, 4.0])
+    targets = jax.tree.map(lambda x: x[1:1 + actor.config.execute_frames], plan_targets(raised))
+    fallen_xy = actor.rollout(state, targets, 0, None)[1][-1, :2]
+    towards = simulated_score(actor, state, raised, 1, flag_xy=flag)
+    assert towards.progress_m == pytest.approx(5.0 - np.linalg.norm(fallen_xy - flag), abs=1e-5)
+    assert towards.frames_up == fall.frames_up  # the rollout does not stop at the flag
+    assert abs(simulated_score(actor, state, still, 1, flag_xy=flag).progress_m) < 0.05
+
+    # Towards a flag: followed first, then the most progress; without: up longest, then error.
+    followed, ahead, farther = Score(20, 20, 0.3, 0.1), Score(20, 20, 0.5, 0.4), Score(
+        12, 20, 0.1, 2.0)
+    assert sorted([farther, followed, ahead], key=lambda x: choice_key(x, True)) == [
+        ahead, followed, farther]
+    assert choice_key(Score(12, 20, 0.1, 0.5), True) < choice_key(Score(15, 20, 0.1, 0.2), True)
+    assert sorted([ahead, farther, followed], key=lambda x: choice_key(x, False)) == [
+        followed, ahead, farther]
     assert best_candidate([(20, 0.3), (20, 0.1), (15, 0.0)]) == 1
 
     keys = []
@@ -412,21 +478,31 @@ def test_choosing_among_plans_keeps_the_one_the_tracker_stays_up_on(actor: Actor
         keys.append(key)
         return (raised, still)[len(keys) - 1], len(keys) - 1
 
-    q, tag, chosen = choose_plan(actor, state, 1, sample, jax.random.PRNGKey(7), 2)
-    assert (chosen, tag) == (1, 1) and q is still
-    np.testing.assert_array_equal(keys[0], jax.random.PRNGKey(7))  # candidate 0: the key
+    for towards_flag in (None, flag):
+        keys.clear()
+        q, tag, chosen = choose_plan(actor, state, 1, sample, jax.random.PRNGKey(7), 2,
+                                     flag_xy=towards_flag)
+        assert (chosen, tag) == (1, 1) and q is still
+        np.testing.assert_array_equal(keys[0], jax.random.PRNGKey(7))  # candidate 0: the key
     keys.clear()
     assert choose_plan(actor, state, 1, sample, jax.random.PRNGKey(7), 1)[2] == 0
+    assert len(keys) == 1
+    # Taken over 5 frames after its history ended: rows 6 .. execute_frames (20 with FAST).
+    np.testing.assert_array_equal(executed_rows(actor, 30, 1, 5), np.arange(6, 21))
+    assert simulated_score(actor, state, still, 1, 5).frames_up == 15
+    assert simulated_score(actor, state, still[:5], 1, 5) == Score(0, 0, 0.0, 0.0)
 
 
-def test_a_session_from_standing_executes_the_candidate_the_tracker_stays_up_on(actor: Actor):
-    """Session(standing_candidates=3): the first plan, from standing, is the best of the
-    three plans sampled with `candidate_key` by the tracker's own rollouts from the standing
-    state; plans that continue a history are sampled once."""
+def test_a_session_from_standing_executes_the_candidate_the_tracker_does_best_on(actor: Actor):
+    """Session(standing_candidates=3): the first plan, from standing, is the best by
+    `choice_key` towards the flag of the three plans sampled with `candidate_key`, by the
+    tracker's own rollouts from the standing state; plans that continue a history are
+    sampled once."""
     made = []
     session = Session(actor, seed=4, instruction=WAYPOINT_TEXT, on_plan=made.append,
                       standing_candidates=3)
-    session.set_waypoints([(2.0, 1.0)])
+    flag = np.array([2.0, 1.0])
+    session.set_waypoints([tuple(flag)])
     frames = []
     while len(frames) < 45:
         frames += session.advance(45 - len(frames))
@@ -436,13 +512,53 @@ def test_a_session_from_standing_executes_the_candidate_the_tracker_stays_up_on(
     events = [e for f in frames for e in f.events if e["type"] == "plan"]
     assert events[0]["candidates"] == 3 and "candidates" not in events[1]
     history = np.asarray(humanoid_q(actor.standing()))[None]
-    plans = [sample_plan(actor, WAYPOINT_TEXT, history, np.array([2.0, 1.0]),
+    plans = [sample_plan(actor, WAYPOINT_TEXT, history, flag,
                          candidate_key(first_plan_key(4), j))[0] for j in range(3)]
-    scores = [simulated_score(actor, actor.standing(), q, 1) for q in plans]
-    assert made[0].candidate == best_candidate(scores) == events[0]["candidate"]
-    np.testing.assert_allclose(made[0].q, plans[made[0].candidate], atol=1e-6)
+    keys = [choice_key(simulated_score(actor, actor.standing(), q, 1, flag_xy=flag), True)
+            for q in plans]
+    expected = min(range(3), key=lambda j: keys[j])
+    assert made[0].candidate == expected == events[0]["candidate"]
+    np.testing.assert_allclose(made[0].q, plans[expected], atol=1e-6)
     with pytest.raises(ValueError, match="standing_candidates"):
         Session(actor, standing_candidates=0)
+
+
+def test_a_session_chooses_a_continuation_from_the_state_it_will_take_over_from(
+        actor: Actor):
+    """Session(continuation_candidates=2) with a planner pool: the plan requested
+    `lookahead_frames` before the switch is scored from the state the current plan's
+    remaining frames are simulated ahead to, and that is the state the session is in when
+    the plan takes over (`elapsed` frames later). Without the option nothing is simulated."""
+    chosen_from = []
+
+    def recording(actor, state, history_frames, sample, key, count, elapsed=0, flag_xy=None):
+        chosen_from.append((state, count, elapsed))
+        return choose_plan(actor, state, history_frames, sample, key, count, elapsed, flag_xy)
+
+    joined = []
+    with ThreadPoolExecutor(1) as pool:
+        session = Session(actor, seed=2, planner_pool=pool, continuation_candidates=2,
+                          chooser=recording,
+                          on_plan=lambda plan: joined.append((plan, session.state,
+                                                              session._cursor)))
+        frames = []
+        while len(joined) < 3 and len(frames) < 80:
+            frames += session.advance(80 - len(frames))
+    assert not any(e["type"] == "fell" for f in frames for e in f.events)
+    (_, first_count, _), (state, count, elapsed) = chosen_from[:2]
+    plan, state_at_join, cursor = joined[1]
+    assert (first_count, count, elapsed) == (1, 2, actor.config.lookahead_frames)
+    assert plan.history_frames == actor.config.history_frames
+    assert cursor == plan.history_frames - 1 + elapsed  # taken over where it was scored
+    for predicted, actual in zip(jax.tree.leaves(state), jax.tree.leaves(state_at_join),
+                                 strict=True):
+        np.testing.assert_allclose(np.asarray(predicted), np.asarray(actual), atol=1e-5)
+    chosen_from.clear()
+    plain = Session(actor, seed=2, chooser=recording)
+    plain.advance(40)
+    assert all(count == 1 and elapsed == 0 for _, count, elapsed in chosen_from)
+    with pytest.raises(ValueError, match="continuation_candidates"):
+        Session(actor, continuation_candidates=0)
 
 
 def test_plan_bench_started_in_a_walks_own_state_follows_it(library: MotionLibrary,

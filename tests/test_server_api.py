@@ -70,6 +70,18 @@ def test_generate_returns_the_simulated_motion(client: TestClient) -> None:
     assert outcome["point"] == [0.5, 0.0] and outcome["closest_m"] >= 0
     assert outcome["reached"] == (outcome["frame"] is not None)
     assert body["timings"]["total_s"] > 0 and body["instruction"] == GOOD["instruction"]
+    # The server's default: the first plan, from standing, chosen among 4.
+    assert body["plans"][0]["candidates"] == 4 and 0 <= body["plans"][0]["candidate"] < 4
+
+
+def test_a_generate_request_can_ask_for_one_plan_without_a_choice(client: TestClient) -> None:
+    request = {**GOOD, "waypoints": [[0.5, 0.0]], "seed": 3}
+    one = client.post("/generate", json={**request, "plan_candidates": 1})
+    assert one.status_code == 200, one.text
+    assert all(plan["candidates"] == 1 and plan["candidate"] == 0
+               for plan in one.json()["plans"])
+    again = client.post("/generate", json={**request, "plan_candidates": 1}).json()
+    assert again["motion"]["link_pos"] == one.json()["motion"]["link_pos"]  # seeded
 
 
 def _json(text: str) -> dict:
@@ -96,6 +108,8 @@ BAD_REQUESTS = {
     "waypoint bool": ({"json": {**GOOD, "waypoints": [[True, 2]]}}, "waypoints.0.0"),
     "waypoints not a list": ({"json": {**GOOD, "waypoints": 3}}, "waypoints"),
     "zero seconds": ({"json": {**GOOD, "seconds": 0}}, "seconds"),
+    "no plan candidates": ({"json": {**GOOD, "plan_candidates": 0}}, "plan_candidates"),
+    "too many plan candidates": ({"json": {**GOOD, "plan_candidates": 9}}, "plan_candidates"),
     "too many seconds": ({"json": {**GOOD, "seconds": 1e6}}, "seconds"),
     "seconds NaN": (_json('{"instruction": "walk", "seconds": NaN}'), "seconds"),
     "negative seed": ({"json": {**GOOD, "seed": -1}}, "seed"),
@@ -279,7 +293,7 @@ def test_limits_name_the_configured_bounds() -> None:
         limits.waypoints([(0.0, 3.5)])
 
 
-def test_the_root_assist_and_the_plan_choice_are_off_unless_asked_for(checkpoints) -> None:
+def test_the_root_assist_is_off_and_plans_from_standing_are_chosen_among_4(checkpoints) -> None:
     assert parse_settings([]).assist_force == 0.0
     settings = parse_settings(["--assist-force", "100", "--assist-torque", "50",
                                "--max-sessions", "1"])
@@ -289,14 +303,22 @@ def test_the_root_assist_and_the_plan_choice_are_off_unless_asked_for(checkpoint
                        lines.append)
     assert actor.config.assist == AssistConfig(max_force=100.0, max_torque=50.0)
     assert any("not physical" in line for line in lines)
-    assert actor.config.standing_plan_candidates == 1
+    assert actor.config.standing_plan_candidates == 4
+    assert actor.config.continuation_plan_candidates == 1
+    assert any("among 4 plans from standing" in line for line in lines)
+    choosing = parse_settings(["--standing-plan-candidates", "3",
+                               "--continuation-plan-candidates", "2"])
     chooser = load_actor(settings.model_copy(update={
         "planner_dir": checkpoints / "planner", "tracker_dir": checkpoints / "tracker",
-        "standing_plan_candidates": parse_settings(
-            ["--standing-plan-candidates", "3"]).standing_plan_candidates}), lines.append)
+        "standing_plan_candidates": choosing.standing_plan_candidates,
+        "continuation_plan_candidates": choosing.continuation_plan_candidates}), lines.append)
     assert chooser.config.standing_plan_candidates == 3
-    assert any("among 3 plans" in line for line in lines)
-    with pytest.raises(ValidationError, match="standing_plan_candidates"):
-        parse_settings(["--standing-plan-candidates", "0"])
+    assert chooser.config.continuation_plan_candidates == 2
+    assert any("among 3 plans from standing" in line for line in lines)
+    assert any("among 2 plans where a plan continues" in line for line in lines)
+    for flag, name in (("--standing-plan-candidates", "standing_plan_candidates"),
+                       ("--continuation-plan-candidates", "continuation_plan_candidates")):
+        with pytest.raises(ValidationError, match=name):
+            parse_settings([flag, "0"])
     with pytest.raises(ValidationError, match="assist_force"):
         parse_settings(["--assist-force", "-1"])

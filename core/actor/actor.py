@@ -79,9 +79,13 @@ class ActorConfig:
     plan_smoothing_frames: float = 0.0
     # Plans sampled from standing (an episode's first, and every plan after a reset) in
     # offline generation (core.actor.offline.generate, POST /generate), of which the one
-    # the tracker stays up on longest over its executed frames is kept
-    # (core.actor.plan_choice; 1: the first, no simulation). Live sessions do not choose.
+    # the tracker does best on over its executed frames is kept (core.actor.plan_choice:
+    # towards a flag, followed to its switch, then nearest the flag; without one, up
+    # longest; 1: the first, no simulation). Live sessions do not choose.
     standing_plan_candidates: int = 1
+    # The same for the plans that continue the current one at its switch frame, scored from
+    # the state the current plan is simulated ahead to (Session.continuation_candidates).
+    continuation_plan_candidates: int = 1
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset

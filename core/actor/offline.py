@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from core.actor.actor import Actor
+from core.actor.plan_choice import Chooser, choose_plan
 from core.actor.session import PlanResult, Session
 
 
@@ -29,7 +30,8 @@ class Rollout:
     link_pos: np.ndarray  # (T, 13, 3) [m]
     link_rot: np.ndarray  # (T, 13, 4) wxyz
     # each: start_frame (the simulated frame its history ends at), q (N, 35) world,
-    # history_frames (k: q[k - 1] is that simulated frame), seconds
+    # history_frames (k: q[k - 1] is that simulated frame), seconds, candidates (plans
+    # sampled to choose it, core.actor.plan_choice), candidate (its index among them)
     plans: list[dict[str, Any]]
     waypoints_reached: list[int | None]  # per flag: the frame it was reached, or None
     events: list[dict[str, Any]]
@@ -39,20 +41,30 @@ class Rollout:
 
 
 def generate(actor: Actor, instruction: str, seconds: float,
-             waypoints: list[tuple[float, float]] | None = None, seed: int = 0) -> Rollout:
-    """Simulate `seconds` of the instruction (and flags, in order) from standing at the origin."""
+             waypoints: list[tuple[float, float]] | None = None, seed: int = 0,
+             chooser: Chooser = choose_plan, standing_candidates: int | None = None
+             ) -> Rollout:
+    """Simulate `seconds` of the instruction (and flags, in order) from standing at the
+    origin. chooser: how plans are chosen among candidates (`Session`'s);
+    standing_candidates: plans sampled from standing (None: the actor's
+    `standing_plan_candidates`)."""
     start = time.perf_counter()
     plans: list[dict[str, Any]] = []
 
     def record(plan: PlanResult) -> None:
         plans.append({"start_frame": plan.requested_at, "q": plan.q,
-                      "history_frames": plan.history_frames, "seconds": plan.seconds})
+                      "history_frames": plan.history_frames, "seconds": plan.seconds,
+                      "candidates": plan.candidates, "candidate": plan.candidate})
 
     # One planner thread: the next plan is sampled while the frames before it simulate.
     with ThreadPoolExecutor(1, thread_name_prefix="generate-planner") as pool:
         session = Session(actor, seed=seed, instruction=instruction, planner_pool=pool,
                           on_plan=record,
-                          standing_candidates=actor.config.standing_plan_candidates)
+                          standing_candidates=(actor.config.standing_plan_candidates
+                                               if standing_candidates is None
+                                               else standing_candidates),
+                          continuation_candidates=actor.config.continuation_plan_candidates,
+                          chooser=chooser)
         return _generate(session, plans, seconds, waypoints, start)
 
 

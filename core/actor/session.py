@@ -24,8 +24,9 @@ x, y of its last 25% of frames), and the next flag becomes the target once the p
 within `waypoint_reach_m` of it. Falls (the head more than 0.5 m below the plan's head for
 `fall_frames` frames in a row, `core.sim.falls`) and non-finite states reset the character
 to standing where it was, facing where it faced; the session goes on and reports it. An
-offline session can sample several plans from standing and execute the one the tracker
-stays up on longest (`standing_candidates`, `core.actor.plan_choice`).
+offline session can sample several plans, from standing and where a plan continues the
+last, and execute the one the tracker does best on (`standing_candidates`,
+`continuation_candidates`, `core.actor.plan_choice`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ import jax
 import numpy as np
 
 from core.actor.actor import Actor
-from core.actor.plan_choice import choose_plan
+from core.actor.plan_choice import Chooser, choose_plan, state_at_join
 from core.actor.targets import (
     blend_seam,
     frame_at,
@@ -127,16 +128,27 @@ class Session:
     def __init__(self, actor: Actor, seed: int = 0, instruction: str = DEFAULT_INSTRUCTION,
                  planner_pool: ThreadPoolExecutor | None = None,
                  on_plan: Callable[[PlanResult], None] | None = None,
-                 standing_candidates: int = 1) -> None:
+                 standing_candidates: int = 1, continuation_candidates: int = 1,
+                 chooser: Chooser = choose_plan) -> None:
         """on_plan: called (in the stepping thread) with every plan as it takes over.
         standing_candidates: plans sampled from standing (the first plan and every plan
-        after a reset), of which the one the tracker stays up on longest is executed
-        (`core.actor.plan_choice`; 1: no choice). For offline sessions: a live character
-        would stand until all of them are sampled and simulated."""
-        if standing_candidates < 1:
-            raise ValueError(f"standing_candidates must be >= 1, not {standing_candidates}")
+        after a reset), of which the one the tracker does best on is executed
+        (`core.actor.plan_choice.choice_key`: towards a flag, followed to its switch, then
+        nearest the flag; 1: no choice).
+        continuation_candidates: the same for the plans that continue the current one when
+        it reaches its switch frame, scored from the state the current plan is simulated
+        ahead to. Both for offline sessions (`advance`): a live character would stand while
+        the candidates are sampled and simulated, and joins a plan where the elapsed wall
+        time puts it, which no simulation ahead can know. chooser: samples and chooses
+        (`choose_plan`'s signature; `bench.choice_rules` passes one that records)."""
+        for name, count in (("standing_candidates", standing_candidates),
+                            ("continuation_candidates", continuation_candidates)):
+            if count < 1:
+                raise ValueError(f"{name} must be >= 1, not {count}")
         self.actor = actor
         self._standing_candidates = standing_candidates
+        self._continuation_candidates = continuation_candidates
+        self._chooser = chooser
         self._on_plan = on_plan
         self.config = actor.config
         self._pool = planner_pool
@@ -292,9 +304,9 @@ class Session:
         self._key, key = jax.random.split(self._key)
         history = np.stack(self.history)
         flag = self.current_flag
-        args = (self.instruction, history, flag,
-                None if flag is None else self.waypoints[flag], key, self._generation,
-                self.frame_index, self.state)
+        flag_xy = None if flag is None else self.waypoints[flag]
+        args = (self.instruction, history, flag, flag_xy, key, self._generation,
+                self.frame_index, self.state, self._ahead(reason, flag_xy))
         self._pending_generation = self._generation
         self._event("planning", reason=reason)
         if isinstance(self._pending, Future):
@@ -308,15 +320,50 @@ class Session:
 
     def _sample(self, instruction: str, history: np.ndarray, flag: int | None,
                 flag_xy: np.ndarray | None, key: jax.Array, generation: int,
-                requested_at: int, state: Any) -> PlanResult:
+                requested_at: int, state: Any,
+                ahead: tuple[TrackTarget | None, int, np.ndarray | None] | None
+                ) -> PlanResult:
         start = time.perf_counter()
-        standing = len(history) == 1 and not self.actor.has_box(state)
-        count = self._standing_candidates if standing else 1
-        q, waypoint_world, chosen = choose_plan(
-            self.actor, state, len(history),
-            lambda k: sample_plan(self.actor, instruction, history, flag_xy, k), key, count)
+        count, joined, elapsed = self._choice(len(history), state, ahead)
+        q, waypoint_world, chosen = self._chooser(
+            self.actor, joined, len(history),
+            lambda k: sample_plan(self.actor, instruction, history, flag_xy, k), key, count,
+            elapsed, flag_xy)
         return PlanResult(q, plan_targets(q), len(history), requested_at, generation,
                           time.perf_counter() - start, flag, waypoint_world, count, chosen)
+
+    def _choice(self, history_frames: int, state: Any,
+                ahead: tuple[TrackTarget | None, int, np.ndarray | None] | None
+                ) -> tuple[int, Any, int]:
+        """For a plan requested from `state` with `history_frames` history frames: (plans to
+        sample and choose from, the state it takes over from, frames that will have passed
+        since its history ended when it does)."""
+        if self.actor.has_box(state):  # the box's flight is not simulated ahead
+            return 1, state, 0
+        if history_frames == 1:
+            return self._standing_candidates, state, 0
+        if ahead is None:
+            return 1, state, 0
+        targets, fallen, flag_xy = ahead
+        joined = state_at_join(self.actor, state, targets, fallen, flag_xy)
+        if joined is None:  # it falls or reaches the flag first: the plan will be dropped
+            return 1, state, 0
+        return self._continuation_candidates, joined, 0 if targets is None else len(
+            targets.joints)
+
+    def _ahead(self, reason: str, flag_xy: np.ndarray | None
+               ) -> tuple[TrackTarget | None, int, np.ndarray | None] | None:
+        """For a continuation plan of a choosing session: the current plan's targets still
+        to run before its switch frame (None: none), the fallen-frame counter and the flag,
+        from which `state_at_join` simulates the state the plan will take over from. None
+        when the plan is not chosen: other requests are joined as soon as they are sampled."""
+        if reason != "continue" or self._continuation_candidates == 1 or self.plan is None:
+            return None
+        rows = np.arange(self._cursor + 1, self._switch_frame() + 1)
+        if len(rows) > self.actor.chunk_frames:
+            return None  # more than one compiled rollout ahead: not worth it
+        targets = None if len(rows) == 0 else jax.tree.map(lambda x: x[rows], self.plan.targets)
+        return targets, self._fallen_frames, flag_xy
 
     def _join_plan(self, wait: bool = False) -> None:
         pending = self._pending
