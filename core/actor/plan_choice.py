@@ -63,7 +63,8 @@ class Score(NamedTuple):
 
     @property
     def followed(self) -> bool:
-        """Whether the tracker stayed up to the plan's switch frame."""
+        """Whether the tracker stayed up to the plan's switch frame (a fall that completes
+        on the last row also stops the rollout there, and counts as followed)."""
         return self.frames_up == self.frames
 
 
