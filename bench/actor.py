@@ -5,7 +5,7 @@ The paper's waypoint task on the whole system (planner + tracker + simulation, a
 instruction "a person walks forward", and success when the simulated pelvis comes within
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
 and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint;
-`--path-ease N`, `--seam-blend N`, `--start-ramp N`, `--smooth S` and
+`--path-ease N`, `--seam-blend N`, `--start-ramp N`, `--smooth S`,
 `--standing-candidates K` and `--continuation-candidates K` plan with other `ActorConfig`
 settings. `--seed K` draws another
 set of flags and sampling keys (episode k samples with seed K + k), for a second look at a

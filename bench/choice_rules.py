@@ -26,32 +26,29 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from core.actor.actor import Actor, ActorConfig
-from core.actor.offline import generate
+from core.actor.offline import waypoint_episodes
 from core.actor.plan_choice import (
     Chooser,
     Sampler,
     Score,
+    best_scored,
     candidate_key,
-    choice_key,
     executed_rows,
+    progress_towards,
     simulated_score,
 )
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
 from core.planner.planner import Planner
-from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 
 # rule(scores of one decision's candidates) -> the index it picks
 RULES: dict[str, Callable[[list[Score]], int]] = {
     "candidate 0 (no choice)": lambda scores: 0,
-    "up longest, then error (session 20)": lambda scores: min(
-        range(len(scores)), key=lambda j: choice_key(scores[j], toward_flag=False)),
-    "followed, then progress (the session's)": lambda scores: min(
-        range(len(scores)), key=lambda j: choice_key(scores[j], toward_flag=True)),
+    "up longest, then error (session 20)": lambda scores: best_scored(scores, False),
+    "followed, then progress (the session's)": lambda scores: best_scored(scores, True),
     "progress only": lambda scores: max(range(len(scores)),
                                         key=lambda j: scores[j].progress_m),
 }
@@ -83,8 +80,7 @@ def plan_progress(actor: Actor, state: Any, q: np.ndarray, history_frames: int,
     """How much nearer the flag (2,) [m] the plan q (T, 35) itself puts the pelvis at its
     last executed row than the simulated pelvis is at the join [m]."""
     last = executed_rows(actor, len(q), history_frames, elapsed)[-1]
-    start = np.asarray(humanoid_q(state))[:2]
-    return float(np.linalg.norm(start - flag_xy) - np.linalg.norm(q[last, :2] - flag_xy))
+    return progress_towards(state, q[last, :2], flag_xy)
 
 
 def summarise(decisions: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -93,9 +89,9 @@ def summarise(decisions: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     for name, rule in RULES.items():
         chosen = [rule(d["scores"]) for d in decisions]
         picked = [d["scores"][j] for d, j in zip(decisions, chosen, strict=True)]
+        planned = [d["plan_progress"][j] for d, j in zip(decisions, chosen, strict=True)]
         summary[name] = {
-            "plan_progress_m_mean": float(np.mean([d["plan_progress"][j] for d, j in
-                                                   zip(decisions, chosen, strict=True)])),
+            "plan_progress_m_mean": float(np.mean(planned)),
             "frames_up_mean": float(np.mean([s.frames_up for s in picked])),
             "followed_fraction": float(np.mean([s.followed for s in picked])),
             "progress_m_mean": float(np.mean([s.progress_m for s in picked])),
@@ -123,11 +119,8 @@ def main() -> None:
     flags = waypoint_targets(50, np.random.default_rng(args.seed))[: args.episodes]
     decisions: list[dict[str, Any]] = []
     chooser = recording_chooser(decisions)
-    reached = 0
-    for k, flag in enumerate(tqdm(flags, desc="episodes")):
-        rollout = generate(actor, WAYPOINT_TEXT, args.seconds, [tuple(map(float, flag))],
-                           seed=args.seed + k, chooser=chooser)
-        reached += rollout.waypoints_reached[0] is not None
+    reached = sum(rollout.waypoints_reached[0] is not None for rollout in waypoint_episodes(
+        actor, WAYPOINT_TEXT, args.seconds, flags, args.seed, chooser=chooser))
     result: dict[str, Any] = {"episodes": args.episodes, "candidates": args.candidates,
                               "seed": args.seed, "flags_reached_unchosen": int(reached)}
     for kind, standing in (("standing", True), ("continuing", False)):

@@ -69,12 +69,14 @@ def generate(actor: Actor, instruction: str, seconds: float,
 
 
 def waypoint_episodes(actor: Actor, instruction: str, seconds: float, targets: np.ndarray,
-                      first_seed: int, progress: bool = True) -> Iterator[Rollout]:
+                      first_seed: int, progress: bool = True,
+                      chooser: Chooser = choose_plan) -> Iterator[Rollout]:
     """One `generate` episode per flag of targets (N, 2) [m], episode k sampled with seed
-    first_seed + k (the waypoint task of bench.actor and core.actor.collect_plans)."""
+    first_seed + k (the waypoint task of bench.actor, bench.choice_rules and
+    core.actor.collect_plans)."""
     for k, target in enumerate(tqdm(targets, desc="waypoints", disable=not progress)):
         yield generate(actor, instruction, seconds, [tuple(map(float, target))],
-                       seed=first_seed + k)
+                       seed=first_seed + k, chooser=chooser)
 
 
 def _generate(session: Session, plans: list[dict[str, Any]], seconds: float,

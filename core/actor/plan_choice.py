@@ -79,12 +79,15 @@ def simulated_score(actor: Actor, state: Any, q: np.ndarray, history_frames: int
     targets = jax.tree.map(lambda x: x[rows], plan_targets(q))
     _, stepped, pos, _ = actor.rollout(state, targets, 0, None)
     summary = tracking_summary(pos, np.asarray(targets.links.pos[: len(pos)]))
-    progress = 0.0
-    if flag_xy is not None:
-        start_xy = np.asarray(humanoid_q(state))[:2]
-        progress = float(np.linalg.norm(start_xy - flag_xy)
-                         - np.linalg.norm(stepped[-1, :2] - flag_xy))
+    progress = 0.0 if flag_xy is None else progress_towards(state, stepped[-1, :2], flag_xy)
     return Score(len(pos), len(rows), summary["mean_error_m"], progress)
+
+
+def progress_towards(state: Any, end_xy: np.ndarray, flag_xy: np.ndarray) -> float:
+    """How much nearer the flag (2,) [m] the ground point end_xy (2,) [m] is than the
+    pelvis of `state` [m]."""
+    start_xy = np.asarray(humanoid_q(state))[:2]
+    return float(np.linalg.norm(start_xy - flag_xy) - np.linalg.norm(end_xy - flag_xy))
 
 
 def choice_key(score: Score, toward_flag: bool) -> tuple[float, float]:
@@ -96,6 +99,11 @@ def choice_key(score: Score, toward_flag: bool) -> tuple[float, float]:
     if toward_flag:
         return (0.0 if score.followed else 1.0, -score.progress_m)
     return (-score.frames_up, score.error_m)
+
+
+def best_scored(scores: list[Score], toward_flag: bool) -> int:
+    """Index of the best of `scores` by `choice_key`, ties to the lowest index."""
+    return min(range(len(scores)), key=lambda j: choice_key(scores[j], toward_flag))
 
 
 def best_candidate(scores: list[tuple[float, float]]) -> int:
@@ -127,7 +135,7 @@ def choose_plan(actor: Actor, state: Any, history_frames: int, sample: Sampler,
     plans = [sample(candidate_key(key, j)) for j in range(count)]
     if count == 1:
         return (*plans[0], 0)
-    keys = [choice_key(simulated_score(actor, state, q, history_frames, elapsed, flag_xy),
-                       flag_xy is not None) for q, _ in plans]
-    chosen = min(range(count), key=lambda j: keys[j])
+    scores = [simulated_score(actor, state, q, history_frames, elapsed, flag_xy)
+              for q, _ in plans]
+    chosen = best_scored(scores, flag_xy is not None)
     return (*plans[chosen], chosen)
