@@ -41,6 +41,10 @@ def parse_settings(argv: list[str] | None) -> Settings:
     parser.add_argument("--continuation-plan-candidates", type=int,
                         help="POST /generate: the same where a plan continues the last "
                              "(default 1)")
+    parser.add_argument("--live-plan-candidates", type=int,
+                        help="live sessions: plans sampled from standing to choose from "
+                             "(default 1: no choice; each more costs the character "
+                             "about 0.6 s standing by)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)

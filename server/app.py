@@ -48,7 +48,7 @@ def create_app(settings: Settings | None = None, actor_factory: ActorFactory | N
         actor = await asyncio.to_thread(factory, settings, report)
         warm_up_s = await asyncio.to_thread(warm_up, actor, report)
         sessions = SessionManager(actor, settings.max_sessions, settings.planner_workers,
-                                  settings.stepping_lanes)
+                                  settings.stepping_lanes, settings.live_plan_candidates)
         generator = Generator(actor, settings.generate_queue)
         app.state.runtime = Runtime(settings, Limits.from_settings(settings), actor, sessions,
                                     warm_up_s, generator)

@@ -48,6 +48,8 @@ def load_actor(settings: Settings, report: Report) -> Actor:
                          (settings.continuation_plan_candidates, "where a plan continues")):
         if count > 1:
             report(f"POST /generate chooses among {count} plans {where}")
+    if settings.live_plan_candidates > 1:
+        report(f"live sessions choose among {settings.live_plan_candidates} plans from standing")
     return Actor(planner, tracker, ActorConfig(
         assist=assist, standing_plan_candidates=settings.standing_plan_candidates,
         continuation_plan_candidates=settings.continuation_plan_candidates))

@@ -274,7 +274,7 @@ class Tab:
                         self._flag_handles[shown][0].color = REACHED_FLAG_COLOR
                 new_plan |= event["type"] == "plan"
         if self._show_plan.value:
-            self._draw_ghost(frame)
+            self._draw_ghost()
             if new_plan:
                 self._draw_plan_path()
         if self._follow.value and time.monotonic() >= self._follow_from:
@@ -285,13 +285,11 @@ class Tab:
     def _on_error(self, message: str) -> None:
         self._notice = message
 
-    def _draw_ghost(self, frame: Frame) -> None:
+    def _draw_ghost(self) -> None:
         plan = self.session.plan
         if plan is None:
             return
-        # The plan frame the tracker aimed at in this step (Session's cursor).
-        cursor = min(plan.history_frames - 1 + frame.index - plan.requested_at,
-                     len(plan.q) - 1)
+        cursor = self.session.plan_cursor  # the plan frame the tracker aimed at in this step
         links = plan.targets.links
         self.ghost.update(links.pos[cursor], links.rot[cursor])
 

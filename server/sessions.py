@@ -11,6 +11,10 @@ one planner thread pool, so a flood of instructions from one client queues behin
 others' plans instead of multiplying the CPU load. Each frame goes to the session's
 `on_frame` callback, called in the stepping thread: a listener must not block for long
 (the websocket hands the frame to its event loop; Viser sends it from there).
+From standing (a new session, and after every fall or reset) each character stands by,
+not simulated, until its plan has been sampled; with `standing_candidates` K > 1 it samples
+K plans and executes the one the tracker does best on (`core.actor.session.Session`),
+standing by while all K are sampled and simulated.
 """
 
 from __future__ import annotations
@@ -215,9 +219,10 @@ class SessionManager:
     """Opens and closes live sessions under one cap, with one shared planner pool."""
 
     def __init__(self, actor: Actor, max_sessions: int, planner_workers: int = 1,
-                 lanes: int = 2) -> None:
+                 lanes: int = 2, standing_candidates: int = 1) -> None:
         self.actor = actor
         self.max_sessions = max_sessions
+        self.standing_candidates = standing_candidates
         self.pool = ThreadPoolExecutor(planner_workers, thread_name_prefix="planner")
         self.lanes = [Stepper(f"session-lane-{i}") for i in range(lanes)]
         self._lock = threading.Lock()
@@ -241,7 +246,8 @@ class SessionManager:
                 live.lane is stepper for live in self._sessions.values()))
             self._opening += 1  # the slot is held while the Session is built, unlocked
         try:
-            session = Session(self.actor, seed=session_id, planner_pool=self.pool)
+            session = Session(self.actor, seed=session_id, planner_pool=self.pool,
+                              standing_candidates=self.standing_candidates)
             live = LiveSession(session_id, kind, session, lane, on_frame, on_error)
             with self._lock:
                 self._sessions[session_id] = live

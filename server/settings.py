@@ -49,6 +49,11 @@ class Settings(BaseSettings):
     continuation_plan_candidates: int = Field(
         1, ge=1, le=8, description="POST /generate: the same for the plans that continue the "
         "last at its switch frame, scored from the state it is simulated ahead to")
+    live_plan_candidates: int = Field(
+        1, ge=1, le=8, description="live sessions (websocket, Viser): plans sampled from "
+        "standing (a new character, and after every fall or reset), of which the one the "
+        "tracker does best on is executed; the character stands by while they are sampled "
+        "and simulated, about 0.6 s per plan on the 2-core CPU (1: no choice)")
     max_instruction_chars: int = Field(300, ge=1, description="longest instruction [characters]")
     max_waypoints: int = Field(16, ge=1, description="most flags per request or session")
     max_seconds: float = Field(30.0, gt=0, description="longest POST /generate motion [s]")

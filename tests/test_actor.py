@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
@@ -13,6 +15,9 @@ import pytest
 
 from bench.actor import falls_in_plans
 from bench.choice_rules import summarise as summarise_rules
+from bench.live_actor import Episode as LiveEpisode
+from bench.live_actor import stand_by_spells
+from bench.live_actor import summarise as summarise_live
 from bench.plan_choice import best_of
 from bench.tracker_plans import (
     jitter,
@@ -239,13 +244,22 @@ def test_non_finite_states_and_falls_reset_the_character(actor: Actor):
 
 
 def test_background_planning_joins_at_the_elapsed_frame(actor: Actor):
+    """With a planner pool the character stands by (unsimulated) for its first plan, then
+    walks on while the next plans are sampled in the background."""
     with ThreadPoolExecutor(1) as pool:
         session = Session(actor, seed=5, instruction="a person walks forward",
                           planner_pool=pool)
-        frames = [session.step() for _ in range(60)]
+        frames = [session.step()]
+        deadline = time.monotonic() + 120
+        while session.plan is None and time.monotonic() < deadline:
+            frames.append(session.step())
+        waiting = len(frames) - 1
+        frames += [session.step() for _ in range(60)]
     plans = [e for f in frames for e in f.events if e["type"] == "plan"]
     assert len(plans) >= 2
-    assert [f.index for f in frames] == list(range(1, 61))
+    assert not any(f.simulated for f in frames[:waiting])
+    assert all(f.simulated for f in frames[waiting:])
+    assert [f.index for f in frames] == list(range(1, len(frames) + 1))
     assert all(np.all(np.isfinite(f.q)) for f in frames)
 
 
@@ -437,6 +451,19 @@ def test_the_waypoint_bench_counts_each_fall_in_the_plan_it_came_in():
     assert falls_in_plans(rollout) == ["standing", "continuing", "continuing"]
 
 
+def test_the_live_waypoint_bench_counts_flags_falls_and_standing_by():
+    """bench.live_actor on made-up episodes: a spell is a run of frames stood by."""
+    assert stand_by_spells([False, False, True, True, False, True]) == 2
+    assert stand_by_spells([True, True]) == 0
+    episodes = [LiveEpisode(60, 2, 300, 45, 3, 10.0), LiveEpisode(None, 1, 300, 15, 2, 10.0)]
+    summary = summarise_live(episodes)
+    assert summary["waypoint_success_live"] == 0.5
+    assert summary["median_seconds_to_reach"] == 2.0 and summary["falls"] == 3
+    assert summary["stood_by_share"] == 0.1
+    assert summary["stood_by_s_per_plan"] == pytest.approx(60 / 30 / 5)
+    assert summary["fps"] == 30.0
+
+
 def test_choosing_among_plans_keeps_the_one_the_tracker_does_best_on(actor: Actor):
     """core.actor.plan_choice: a plan whose head is 1 m above the character's is a fall from
     the first frame (the rollout stops after `fall_frames`); a still one is followed for
@@ -521,6 +548,41 @@ def test_a_session_from_standing_executes_the_candidate_the_tracker_does_best_on
     np.testing.assert_allclose(made[0].q, plans[expected], atol=1e-6)
     with pytest.raises(ValueError, match="standing_candidates"):
         Session(actor, standing_candidates=0)
+
+
+def test_a_live_session_stands_by_while_its_plan_from_standing_is_chosen(actor: Actor):
+    """Stepped live (`step`, a planner pool), a session choosing among 2 plans from standing
+    streams its standing pose unsimulated until the plan is there, and the plan takes over
+    at its first frame: the plan and the first simulated frame are the ones a session
+    planning synchronously makes."""
+    flag = (2.0, 1.0)
+    made, reference = [], []
+    gate = threading.Event()
+    with ThreadPoolExecutor(1) as pool:
+        session = Session(actor, seed=4, instruction=WAYPOINT_TEXT, planner_pool=pool,
+                          standing_candidates=2, on_plan=made.append)
+        session.set_waypoints([flag])
+        pool.submit(gate.wait)  # the planner is busy: the plan cannot come yet
+        standing = session.q.copy()
+        frames = [session.step() for _ in range(8)]
+        assert session.standing_by and session.simulated_frames == 0
+        assert [f.index for f in frames] == list(range(1, 9))
+        assert not any(f.simulated for f in frames)
+        assert all(np.array_equal(f.q, standing) for f in frames)
+        assert frames[0].events[0]["type"] == "planning"
+        gate.set()
+        deadline = time.monotonic() + 120
+        while not made and time.monotonic() < deadline:
+            frames.append(session.step())
+    assert frames[-1].simulated and session.simulated_frames == 1
+    assert session.plan_cursor == 1  # the plan's first frame after its history
+    synchronous = Session(actor, seed=4, instruction=WAYPOINT_TEXT, standing_candidates=2,
+                          on_plan=reference.append)
+    synchronous.set_waypoints([flag])
+    first = synchronous.step()
+    assert made[0].candidates == 2 and made[0].candidate == reference[0].candidate
+    np.testing.assert_allclose(made[0].q, reference[0].q, atol=1e-6)
+    np.testing.assert_allclose(frames[-1].q, first.q, atol=1e-5)
 
 
 def test_a_session_chooses_a_continuation_from_the_state_it_will_take_over_from(

@@ -322,3 +322,11 @@ def test_the_root_assist_is_off_and_plans_from_standing_are_chosen_among_4(check
             parse_settings([flag, "0"])
     with pytest.raises(ValidationError, match="assist_force"):
         parse_settings(["--assist-force", "-1"])
+
+
+def test_live_sessions_do_not_choose_unless_asked(client: TestClient) -> None:
+    assert parse_settings([]).live_plan_candidates == 1
+    assert client.app.state.runtime.sessions.standing_candidates == 1
+    assert parse_settings(["--live-plan-candidates", "3"]).live_plan_candidates == 3
+    with pytest.raises(ValidationError, match="live_plan_candidates"):
+        parse_settings(["--live-plan-candidates", "0"])

@@ -66,3 +66,20 @@ def test_a_flood_of_instructions_samples_only_the_latest(server_actor) -> None:
     finally:
         gate.set()
         manager.shutdown()
+
+
+def test_live_sessions_choose_their_plans_from_standing(server_actor) -> None:
+    """A manager's sessions sample `standing_candidates` plans from standing and stand by,
+    unsimulated, until the chosen one takes over."""
+    manager = SessionManager(server_actor, max_sessions=1, standing_candidates=3)
+    try:
+        session = manager.open("websocket", lambda frame: None).session
+        frames = []
+        deadline = time.monotonic() + 120
+        while session.plans_made == 0 and time.monotonic() < deadline:
+            frames.append(session.step())
+        plan = next(e for f in frames for e in f.events if e["type"] == "plan")
+        assert plan["candidates"] == 3
+        assert not any(f.simulated for f in frames[:-1]) and frames[-1].simulated
+    finally:
+        manager.shutdown()

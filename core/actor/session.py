@@ -23,10 +23,15 @@ Flags are followed in order: the current flag is inpainted as the plan's waypoin
 x, y of its last 25% of frames), and the next flag becomes the target once the pelvis is
 within `waypoint_reach_m` of it. Falls (the head more than 0.5 m below the plan's head for
 `fall_frames` frames in a row, `core.sim.falls`) and non-finite states reset the character
-to standing where it was, facing where it faced; the session goes on and reports it. An
-offline session can sample several plans, from standing and where a plan continues the
-last, and execute the one the tracker does best on (`standing_candidates`,
-`continuation_candidates`, `core.actor.plan_choice`).
+to standing where it was, facing where it faced; the session goes on and reports it.
+
+A plan from standing (the first, and every one after a reset) is joined at its first frame:
+while it is sampled the session streams the standing pose without simulating (`step`), so
+the plan takes over from exactly the state it was made from, however long sampling takes.
+That is what lets a session, live or offline, sample several plans from standing and
+execute the one the tracker does best on (`standing_candidates`, `core.actor.plan_choice`).
+An offline session can also choose where a plan continues the last
+(`continuation_candidates`).
 """
 
 from __future__ import annotations
@@ -68,7 +73,7 @@ class PlanResult:
     q: np.ndarray  # (T, 35) world frame; frames [0, k) are the history
     targets: TrackTarget  # (T, ...) FK of q
     history_frames: int  # k
-    requested_at: int  # session frame index of the history's last frame
+    requested_at: int  # simulated frames of the session at the history's last frame
     generation: int  # command generation it was made for (stale plans are dropped)
     seconds: float  # wall time of sampling
     flag_index: int | None  # the flag it heads for, if any
@@ -79,9 +84,9 @@ class PlanResult:
 
 @dataclass
 class Frame:
-    """One simulated frame, as streamed."""
+    """One frame, as streamed: simulated, or standing by (`simulated`)."""
 
-    index: int  # frames since the session started
+    index: int  # frames since the session started (streamed, simulated or standing by)
     time_s: float  # index / 30 [s]
     q: np.ndarray  # (35,) [m, rad]
     link_pos: np.ndarray  # (13, 3) [m]
@@ -89,6 +94,7 @@ class Frame:
     flag_index: int | None  # the flag being headed for, None without flags / all reached
     events: list[dict[str, Any]] = field(default_factory=list)
     box: tuple[np.ndarray, np.ndarray] | None = None  # thrown box pos (3,) [m], rot (4,) wxyz
+    simulated: bool = True  # False: standing by for a plan from standing, nothing simulated
 
 
 def sample_plan(actor: Actor, instruction: str, history: np.ndarray,
@@ -135,12 +141,14 @@ class Session:
         after a reset), of which the one the tracker does best on is executed
         (`core.actor.plan_choice.choice_key`: towards a flag, followed to its switch, then
         nearest the flag; 1: no choice).
+        Live (`step`) the character stands by, not simulated, while they are sampled
+        and simulated: each costs a plan and a rollout of the frames it would execute.
         continuation_candidates: the same for the plans that continue the current one when
         it reaches its switch frame, scored from the state the current plan is simulated
-        ahead to. Both for offline sessions (`advance`): a live character would stand while
-        the candidates are sampled and simulated, and joins a plan where the elapsed wall
-        time puts it, which no simulation ahead can know. chooser: samples and chooses
-        (`choose_plan`'s signature; `bench.choice_rules` passes one that records)."""
+        ahead to. For offline sessions (`advance`) only: a live character joins such a plan
+        where the elapsed wall time puts it, which no simulation ahead can know. chooser:
+        samples and chooses (`choose_plan`'s signature; `bench.choice_rules` passes one
+        that records)."""
         for name, count in (("standing_candidates", standing_candidates),
                             ("continuation_candidates", continuation_candidates)):
             if count < 1:
@@ -159,6 +167,7 @@ class Session:
         self.waypoints: list[np.ndarray] = []
         self.flag_index = 0
         self.frame_index = 0
+        self.simulated_frames = 0  # control steps simulated (frames standing by are not)
         self.plan: PlanResult | None = None
         self.plans_made = 0
         self.waited_s = 0.0  # wall time spent waiting for plans (`begin_step(wait_at_switch)`)
@@ -166,6 +175,7 @@ class Session:
         self._generation = 0
         self._pending: Future | PlanResult | None = None
         self._pending_generation = -1
+        self._pending_standing = False  # the pending plan starts from standing
         self._fallen_frames = 0
         self._events: list[dict[str, Any]] = []
         self._reset_to(np.zeros(2), 0.0)
@@ -189,9 +199,31 @@ class Session:
 
     # Stepping: one thread only.
     def step(self) -> Frame:
-        """Advance one control step (1/30 s) and return the new frame."""
+        """Advance one control step (1/30 s) and return the new frame. While a plan from
+        standing is being sampled the character stands by: the frame repeats the standing
+        pose and nothing is simulated, so the plan takes over where it was made from."""
         target = self.begin_step()
+        if self.standing_by:
+            return self._stand_by()
         return self.end_step(target, *self.actor.step(self.state, target))
+
+    @property
+    def standing_by(self) -> bool:
+        """No plan yet since a reset, and one from standing is being sampled (a thrown box
+        is in flight: the character is simulated)."""
+        return (self.plan is None and self._pending is not None and self._pending_standing
+                and not self.actor.has_box(self.state))
+
+    @property
+    def plan_cursor(self) -> int:
+        """The frame of `plan` the last step's target was (meaningless without a plan)."""
+        return self._cursor
+
+    def _stand_by(self) -> Frame:
+        self.frame_index += 1
+        events, self._events = self._events, []
+        return Frame(self.frame_index, self.frame_index / 30.0, self.q, self.pos, self.rot,
+                     self.current_flag, events, simulated=False)
 
     def begin_step(self, wait_at_switch: bool = False) -> TrackTarget:
         """The first half of `step`: apply commands, join plans and return the target of
@@ -214,6 +246,7 @@ class Session:
         """The second half of `step`: take the stepped physics state (with its q (35,),
         link pos (13, 3) and rot (13, 4) on the host), check it and return the frame."""
         self.frame_index += 1
+        self.simulated_frames += 1
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(pos))):
             self._event("reset", reason="non-finite simulation state")
             xy, yaw = self.q[:2], float(heading_angle(self.q[3:7]))
@@ -306,8 +339,9 @@ class Session:
         flag = self.current_flag
         flag_xy = None if flag is None else self.waypoints[flag]
         args = (self.instruction, history, flag, flag_xy, key, self._generation,
-                self.frame_index, self.state, self._ahead(reason, flag_xy))
+                self.simulated_frames, self.state, self._ahead(reason, flag_xy))
         self._pending_generation = self._generation
+        self._pending_standing = len(history) == 1
         self._event("planning", reason=reason)
         if isinstance(self._pending, Future):
             # Superseded: if it has not started, it never will (a shared pool would
@@ -378,8 +412,9 @@ class Session:
             result = pending
         if result.generation != self._pending_generation:
             return  # superseded by a newer command
-        # Plan frame k - 1 is the simulated frame `requested_at`; frames have passed since.
-        cursor = result.history_frames - 1 + (self.frame_index - result.requested_at)
+        # Plan frame k - 1 is the simulated frame `requested_at`; frames have passed since
+        # (none for a plan from standing: the character stood by while it was sampled).
+        cursor = result.history_frames - 1 + (self.simulated_frames - result.requested_at)
         self.plan, self._cursor = result, min(cursor, len(result.q) - 1)
         self.plans_made += 1
         if self._on_plan is not None:
