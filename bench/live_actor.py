@@ -67,7 +67,9 @@ def run_episode(manager: SessionManager, flag_xy: np.ndarray, frames: int) -> Ep
     start = time.perf_counter()
     live.start()
     try:
-        done.wait()
+        # A session that gives up (server.sessions.MAX_FAILURES) stops streaming.
+        if not done.wait(timeout=10 * frames / FPS + 120):
+            raise RuntimeError(f"the live session streamed {len(streamed)} of {frames} frames")
     finally:
         manager.close(live)
     wall = time.perf_counter() - start
