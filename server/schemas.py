@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from server.settings import Settings
+from server.settings import MAX_PLAN_CANDIDATES, Settings
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Point = tuple[Finite, Finite]  # (x, y) [m] on the ground, world frame (+z up)
@@ -96,9 +96,9 @@ class GenerateRequest(BaseModel):
     seconds: Finite = Field(6.0, description="length of the motion [s]")
     seed: int = Field(0, ge=0, le=2**31 - 1, strict=True, description="random seed")
     plan_candidates: int | None = Field(
-        None, ge=1, le=8, strict=True, description="plans sampled whenever the character "
-        "starts from standing, of which the one the tracker does best on is executed (1: no "
-        "choice, fastest; null: the server's standing_plan_candidates)")
+        None, ge=1, le=MAX_PLAN_CANDIDATES, strict=True, description="plans sampled "
+        "whenever the character starts from standing, of which the one the tracker does best "
+        "on is executed (1: no choice, fastest; null: the server's standing_plan_candidates)")
 
     def checked(self, limits: Limits) -> GenerateRequest:
         """This request with the instruction stripped; raises InputError on a bad value."""

@@ -7,6 +7,7 @@ command line (`python -m server --help`).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -15,6 +16,12 @@ from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
 from core.skills.checkpoint import DEFAULT_DIR as TRACKER_DIR
 
 FPS = 30  # frames per second of every stream and motion (the planner's and tracker's rate)
+MAX_PLAN_CANDIDATES = 8  # most plans sampled to choose one from (core/actor/plan_choice.py)
+
+
+def _plan_candidates(default: int, description: str) -> Any:
+    """A count of plans to sample and choose among, 1 (no choice) to MAX_PLAN_CANDIDATES."""
+    return Field(default, ge=1, le=MAX_PLAN_CANDIDATES, description=description)
 
 
 class Settings(BaseSettings):
@@ -41,16 +48,16 @@ class Settings(BaseSettings):
                                 "docs/tracker.md)")
     assist_torque: float = Field(0.0, ge=0, description="root assist: cap on its torque [N m] "
                                  "(0: none)")
-    standing_plan_candidates: int = Field(
-        4, ge=1, le=8, description="POST /generate: plans sampled from standing (the first, "
+    standing_plan_candidates: int = _plan_candidates(
+        4, "POST /generate: plans sampled from standing (the first, "
         "and after every fall), of which the one the tracker does best on is executed "
         "(core/actor/plan_choice.py; 1: no choice; each more costs a plan and a 2 s rollout; "
         "a request's plan_candidates overrides it)")
-    continuation_plan_candidates: int = Field(
-        1, ge=1, le=8, description="POST /generate: the same for the plans that continue the "
+    continuation_plan_candidates: int = _plan_candidates(
+        1, "POST /generate: the same for the plans that continue the "
         "last at its switch frame, scored from the state it is simulated ahead to")
-    live_plan_candidates: int = Field(
-        1, ge=1, le=8, description="live sessions (websocket, Viser): plans sampled from "
+    live_plan_candidates: int = _plan_candidates(
+        1, "live sessions (websocket, Viser): plans sampled from "
         "standing (a new character, and after every fall or reset), of which the one the "
         "tracker does best on is executed; the character stands by while they are sampled "
         "and simulated, about 0.6 s per plan on the 2-core CPU (1: no choice)")

@@ -221,9 +221,13 @@ class Session:
 
     def _stand_by(self) -> Frame:
         self.frame_index += 1
+        return self._frame(None, simulated=False)
+
+    def _frame(self, box: tuple[np.ndarray, np.ndarray] | None, simulated: bool) -> Frame:
+        """The frame of the present state, with the events since the last one."""
         events, self._events = self._events, []
         return Frame(self.frame_index, self.frame_index / 30.0, self.q, self.pos, self.rot,
-                     self.current_flag, events, simulated=False)
+                     self.current_flag, events, box, simulated)
 
     def begin_step(self, wait_at_switch: bool = False) -> TrackTarget:
         """The first half of `step`: apply commands, join plans and return the target of
@@ -262,9 +266,7 @@ class Session:
             self._box_frames -= 1
             if self._box_frames <= 0:  # the box has landed: simulate without it again
                 self.state = self.actor.settle(self.state)
-        events, self._events = self._events, []
-        return Frame(self.frame_index, self.frame_index / 30.0, self.q, self.pos, self.rot,
-                     self.current_flag, events, box)
+        return self._frame(box, simulated=True)
 
     def advance(self, max_frames: int) -> list[Frame]:
         """Offline stepping (`core.actor.offline`): up to `max_frames` control steps, the
