@@ -6,10 +6,10 @@ instruction "a person walks forward", and success when the simulated pelvis come
 0.5 m of the target (on the ground) before the time runs out. Also reports falls (resets)
 and how long the motion took to generate. `--tracker DIR` runs another tracker checkpoint;
 `--path-ease N`, `--seam-blend N`, `--start-ramp N`, `--smooth S`,
-`--standing-candidates K` and `--continuation-candidates K` plan with other `ActorConfig`
-settings. `--seed K` draws another
-set of flags and sampling keys (episode k samples with seed K + k), for a second look at a
-difference between trackers.
+`--standing-candidates K`, `--continuation-candidates K`, `--execute-frames N`,
+`--drift-replan M` and `--waypoint-speed V` plan with other `ActorConfig` settings.
+`--seed K` draws another set of flags and sampling keys (episode k samples with seed K + k),
+for a second look at a difference between trackers.
 Prints a table; with --json the last line is one JSON object.
 """
 
@@ -19,6 +19,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,38 @@ from core.sim.assist import AssistConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 
 INSTRUCTION = WAYPOINT_TEXT
+
+
+# Flags that set ActorConfig fields: flag -> (field, what it is). The default is the field's.
+ACTOR_FLAGS = {
+    "--path-ease": ("path_ease_frames", "[frames]"),
+    "--seam-blend": ("seam_blend_frames", "[frames]"),
+    "--start-ramp": ("start_ramp_frames", "[frames]"),
+    "--smooth": ("plan_smoothing_frames", "[frames]"),
+    "--standing-candidates": ("standing_plan_candidates", "(core/actor/plan_choice.py)"),
+    "--continuation-candidates": ("continuation_plan_candidates", ""),
+    "--execute-frames": ("execute_frames", "[frames]: of a plan, before the next"),
+    "--drift-replan": ("drift_replan_m", "[m] (0: off)"),
+    "--waypoint-speed": ("waypoint_speed_m_s", "[m/s]: the pace of plans to a flag"),
+}
+
+
+def add_actor_flags(parser: argparse.ArgumentParser,
+                    flags: tuple[str, ...] = tuple(ACTOR_FLAGS)) -> None:
+    """Add `flags` (keys of ACTOR_FLAGS) to parser, each stored under its field's name."""
+    defaults = ActorConfig()
+    for flag in flags:
+        name, what = ACTOR_FLAGS[flag]
+        value = getattr(defaults, name)
+        parser.add_argument(flag, dest=name, type=type(value), default=value,
+                            help=f"ActorConfig.{name} {what}".rstrip())
+
+
+def actor_config(args: argparse.Namespace, flags: tuple[str, ...] = tuple(ACTOR_FLAGS),
+                 **fields: Any) -> ActorConfig:
+    """The ActorConfig the parsed `flags` (added by `add_actor_flags`) and `fields` give."""
+    chosen = {ACTOR_FLAGS[flag][0]: getattr(args, ACTOR_FLAGS[flag][0]) for flag in flags}
+    return ActorConfig(**chosen, **fields)
 
 
 def falls_in_plans(rollout: Rollout) -> list[str]:
@@ -59,20 +92,7 @@ def main() -> None:
                         help="root assist force cap [N] (default 0: off; core/sim/assist.py)")
     parser.add_argument("--assist-torque", type=float, default=0.0,
                         help="root assist torque cap [N m] (default 0)")
-    parser.add_argument("--path-ease", type=int, default=ActorConfig().path_ease_frames,
-                        help="ActorConfig.path_ease_frames [frames]")
-    parser.add_argument("--seam-blend", type=int, default=ActorConfig().seam_blend_frames,
-                        help="ActorConfig.seam_blend_frames [frames]")
-    parser.add_argument("--start-ramp", type=int, default=ActorConfig().start_ramp_frames,
-                        help="ActorConfig.start_ramp_frames [frames]")
-    parser.add_argument("--smooth", type=float, default=ActorConfig().plan_smoothing_frames,
-                        help="ActorConfig.plan_smoothing_frames [frames]")
-    parser.add_argument("--standing-candidates", type=int,
-                        default=ActorConfig().standing_plan_candidates,
-                        help="ActorConfig.standing_plan_candidates (core/actor/plan_choice.py)")
-    parser.add_argument("--continuation-candidates", type=int,
-                        default=ActorConfig().continuation_plan_candidates,
-                        help="ActorConfig.continuation_plan_candidates")
+    add_actor_flags(parser)
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="tracker checkpoint directory (default: the committed one)")
     parser.add_argument("--planner", type=Path, default=PLANNER_DIR,
@@ -80,15 +100,11 @@ def main() -> None:
     args = parser.parse_args()
     start = time.perf_counter()
     assist = AssistConfig(max_force=args.assist_force, max_torque=args.assist_torque)
-    config = ActorConfig(assist=assist, path_ease_frames=args.path_ease,
-                         seam_blend_frames=args.seam_blend, start_ramp_frames=args.start_ramp,
-                         plan_smoothing_frames=args.smooth,
-                         standing_plan_candidates=args.standing_candidates,
-                         continuation_plan_candidates=args.continuation_candidates)
+    config = actor_config(args, assist=assist)
     actor = Actor(Planner.load(args.planner), load_tracker(args.tracker), config)
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(args.seed))
-    reached, frames, falls, wall, sampled = [], [], 0, [], []
+    reached, frames, falls, wall, sampled, drift_replans = [], [], 0, [], [], 0
     falls_by_plan = {"standing": 0, "continuing": 0}
     for rollout in waypoint_episodes(actor, INSTRUCTION, args.seconds, targets, args.seed):
         hit = rollout.waypoints_reached[0]
@@ -98,6 +114,8 @@ def main() -> None:
         falls += sum(e["type"] == "fell" for e in rollout.events)
         wall.append(rollout.timings["total_s"])
         sampled += [plan["candidates"] for plan in rollout.plans]
+        drift_replans += sum(e["type"] == "planning" and e.get("reason") == "drift"
+                             for e in rollout.events)
         for kind in falls_in_plans(rollout):
             falls_by_plan[kind] += 1
     result = {
@@ -106,6 +124,7 @@ def main() -> None:
         "seconds_allowed": args.seconds,
         "seed": args.seed,
         "median_seconds_to_reach": float(np.median(frames) / 30.0) if frames else None,
+        "reached": reached,  # per flag, in the order drawn (paired comparisons of settings)
         "falls": int(falls),
         # which plan each fall came in: one from standing, or one continuing a history
         "falls_in_standing_plans": falls_by_plan["standing"],
@@ -119,6 +138,10 @@ def main() -> None:
         "plan_smoothing_frames": config.plan_smoothing_frames,
         "standing_plan_candidates": config.standing_plan_candidates,
         "continuation_plan_candidates": config.continuation_plan_candidates,
+        "execute_frames": config.execute_frames,
+        "drift_replan_m": config.drift_replan_m,
+        "waypoint_speed_m_s": config.waypoint_speed_m_s,
+        "drift_replans": drift_replans,
         "plans": len(sampled),
         "plans_sampled_per_plan_mean": float(np.mean(sampled)),
         "tracker": str(args.tracker),

@@ -1,5 +1,5 @@
 """Waypoints in live sessions: `python -m bench.live_actor [--json] [--targets N]
-[--candidates K ...]`.
+[--candidates K ...] [--execute-frames N] [--seam-blend N] [--drift-replan M]`.
 
 bench.actor's waypoint task (its flags: `--seed` draws them) run the way the server runs a
 websocket character: `server.sessions.SessionManager` with one planner thread and one
@@ -8,7 +8,10 @@ sampled, as they do live, and a plan chosen from standing costs the character th
 stands by while the candidates are sampled and simulated. Each episode streams `--seconds`
 x 30 frames from the character's own start. For each candidate count it reports the share
 of flags reached, the median time to reach them and the falls, as bench.actor does, plus
-the share of frames stood by and the frames streamed per second.
+the share of frames stood by and the frames streamed per second. `--execute-frames N`,
+`--seam-blend N` and `--drift-replan M` run the sessions with other
+`ActorConfig.execute_frames` (frames of a plan before the next), `seam_blend_frames` and
+`drift_replan_m` (replan when the body is M metres off its plan).
 
 The episodes run in real time (10 s each by default): 20 flags at three counts take about
 11 minutes. Timings depend on the CPU, so nothing else should run meanwhile.
@@ -27,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bench.actor import ACTOR_FLAGS, actor_config, add_actor_flags
 from core.actor.actor import Actor
 from core.actor.session import Frame
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
@@ -35,6 +39,9 @@ from core.planner.planner import Planner
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from server.sessions import SessionManager
 from server.settings import FPS
+
+# The ActorConfig flags of bench.actor that make sense live (bench.actor.ACTOR_FLAGS).
+LIVE_FLAGS = ("--execute-frames", "--seam-blend", "--drift-replan")
 
 
 @dataclass(frozen=True)
@@ -109,11 +116,13 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="time allowed per flag")
     parser.add_argument("--candidates", type=int, nargs="+", default=[1, 2, 4],
                         help="plans sampled from standing to choose from, one run each")
+    add_actor_flags(parser, LIVE_FLAGS)
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR)
     parser.add_argument("--planner", type=Path, default=PLANNER_DIR)
     args = parser.parse_args()
     start = time.perf_counter()
-    actor = Actor(Planner.load(args.planner), load_tracker(args.tracker))
+    actor = Actor(Planner.load(args.planner), load_tracker(args.tracker),
+                  actor_config(args, LIVE_FLAGS))
     actor.warm_up()
     targets = waypoint_targets(args.targets, np.random.default_rng(args.seed))
     frames = round(args.seconds * FPS)
@@ -138,6 +147,8 @@ def main() -> None:
     if args.json:
         print(json.dumps({"targets": args.targets, "seed": args.seed,
                           "seconds_allowed": args.seconds, "runs": runs,
+                          **{ACTOR_FLAGS[flag][0]: getattr(args, ACTOR_FLAGS[flag][0])
+                             for flag in LIVE_FLAGS},
                           "tracker": str(args.tracker), "planner": str(args.planner),
                           "bench_seconds": time.perf_counter() - start}))
 

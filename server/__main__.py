@@ -45,6 +45,9 @@ def parse_settings(argv: list[str] | None) -> Settings:
                         help="live sessions: plans sampled from standing to choose from "
                              "(default 1: no choice; each more costs the character "
                              "about 0.6 s standing by)")
+    parser.add_argument("--drift-replan", dest="drift_replan_m", type=float,
+                        help="replan as soon as the body is this far from its plan on "
+                             "average [m] (default 0: off)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)

@@ -48,11 +48,14 @@ def load_actor(settings: Settings, report: Report) -> Actor:
                          (settings.continuation_plan_candidates, "where a plan continues")):
         if count > 1:
             report(f"POST /generate chooses among {count} plans {where}")
+    if settings.drift_replan_m > 0:
+        report(f"replanning when the body drifts {settings.drift_replan_m:g} m from its plan")
     if settings.live_plan_candidates > 1:
         report(f"live sessions choose among {settings.live_plan_candidates} plans from standing")
     return Actor(planner, tracker, ActorConfig(
         assist=assist, standing_plan_candidates=settings.standing_plan_candidates,
-        continuation_plan_candidates=settings.continuation_plan_candidates))
+        continuation_plan_candidates=settings.continuation_plan_candidates,
+        drift_replan_m=settings.drift_replan_m))
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:

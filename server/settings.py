@@ -61,6 +61,10 @@ class Settings(BaseSettings):
         "standing (a new character, and after every fall or reset), of which the one the "
         "tracker does best on is executed; the character stands by while they are sampled "
         "and simulated, about 0.6 s per plan on the 2-core CPU (1: no choice)")
+    drift_replan_m: float = Field(
+        0.0, ge=0, description="replan from the simulated state as soon as the body is this far "
+        "from its plan on average [m] (live sessions and POST /generate; 0: off, plans switch "
+        "every 2 s)")
     max_instruction_chars: int = Field(300, ge=1, description="longest instruction [characters]")
     max_waypoints: int = Field(16, ge=1, description="most flags per request or session")
     max_seconds: float = Field(30.0, gt=0, description="longest POST /generate motion [s]")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import copy
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -13,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bench.actor import falls_in_plans
+from bench.actor import actor_config, add_actor_flags, falls_in_plans
 from bench.choice_rules import summarise as summarise_rules
 from bench.live_actor import Episode as LiveEpisode
 from bench.live_actor import stand_by_spells
@@ -38,6 +40,7 @@ from core.actor.plan_choice import (
     executed_rows,
     simulated_score,
 )
+from core.actor.rollout import body_error
 from core.actor.session import Session, first_plan_key, sample_plan
 from core.actor.targets import (
     blend_seam,
@@ -297,6 +300,54 @@ def test_offline_rollouts_make_the_frames_single_steps_make(actor: Actor):
     assert chunked.plans_made == one_by_one.plans_made >= 2
 
 
+def _drifting(actor: Actor, threshold_m: float) -> Actor:
+    """The test actor (same compiled functions) with drift replanning at threshold_m."""
+    drifting = copy.copy(actor)
+    drifting.config = replace(actor.config, drift_replan_m=threshold_m, drift_min_frames=4)
+    return drifting
+
+
+def _drift_frames(frames) -> list[int]:
+    return [e["frame"] for f in frames for e in f.events
+            if e["type"] == "planning" and e["reason"] == "drift"]
+
+
+def test_a_plan_the_body_drifts_from_is_replaced_from_the_simulated_state(actor: Actor):
+    """drift_replan_m: once a plan has run drift_min_frames and the body error against it
+    exceeds the threshold, the next plan is sampled from the simulated state and takes over
+    at its first frame; the chunked offline rollout stops at that frame, so it makes the
+    frames single steps make. A threshold the body never reaches changes nothing."""
+    drifting = _drifting(actor, 0.02)  # every plan of a walk drifts 2 cm within 4 frames
+    one_by_one = Session(drifting, seed=6, instruction="a person walks forward")
+    single = [one_by_one.step() for _ in range(30)]
+    drifts = _drift_frames(single)
+    assert len(drifts) >= 3 and min(np.diff(drifts)) >= 4
+    for frame in drifts:  # sampled from the state there, and joined there
+        assert any(e["type"] == "plan" for e in single[frame].events)
+    chunked = Session(drifting, seed=6, instruction="a person walks forward")
+    frames = []
+    while len(frames) < 30:
+        frames.extend(chunked.advance(30 - len(frames)))
+    assert _drift_frames(frames) == drifts
+    np.testing.assert_allclose(np.stack([f.q for f in frames]),
+                               np.stack([f.q for f in single]), atol=2e-3)
+    steady = Session(_drifting(actor, 100.0), seed=6, instruction="a person walks forward")
+    plain = Session(actor, seed=6, instruction="a person walks forward")
+    for _ in range(25):
+        a, b = steady.step(), plain.step()
+        assert not _drift_frames([a])
+        np.testing.assert_array_equal(a.q, b.q)
+
+
+def test_body_error_is_the_mean_link_distance():
+    pos = np.zeros((13, 3))
+    shifted = pos.copy()
+    shifted[:, 0] = 0.3
+    shifted[0] = (0.0, 0.4, 0.0)  # one link 0.4 m off, the other twelve 0.3 m
+    np.testing.assert_allclose(float(body_error(shifted, pos)), (0.4 + 12 * 0.3) / 13,
+                               rtol=1e-6)
+
+
 def test_generate_samples_plans_ahead_and_is_still_deterministic(actor: Actor):
     """/generate samples the next plan while frames simulate; it is joined where it is due,
     whatever the timing, so one seed gives one motion."""
@@ -450,6 +501,22 @@ def test_the_waypoint_bench_counts_each_fall_in_the_plan_it_came_in():
                       [plan(0, 1), plan(40, 1), plan(85, 10), plan(130, 1), plan(175, 10)],
                       [None], events)
     assert falls_in_plans(rollout) == ["standing", "continuing", "continuing"]
+
+
+def test_the_waypoint_benches_set_actor_config_fields_from_their_flags():
+    parser = argparse.ArgumentParser()
+    add_actor_flags(parser)
+    assert actor_config(parser.parse_args([])) == ActorConfig()
+    args = parser.parse_args(["--drift-replan", "1.25", "--execute-frames", "30",
+                              "--smooth", "2"])
+    config = actor_config(args, assist=AssistConfig(max_force=5.0))
+    assert (config.drift_replan_m, config.execute_frames, config.plan_smoothing_frames) == \
+        (1.25, 30, 2.0)
+    assert config.assist.max_force == 5.0 and config.seam_blend_frames == 30
+    live = argparse.ArgumentParser()
+    add_actor_flags(live, ("--drift-replan",))
+    with pytest.raises(SystemExit):
+        live.parse_args(["--smooth", "2"])  # only the flags asked for
 
 
 def test_the_live_waypoint_bench_counts_flags_falls_and_standing_by():

@@ -306,22 +306,28 @@ def test_the_root_assist_is_off_and_plans_from_standing_are_chosen_among_4(check
     assert actor.config.standing_plan_candidates == 4
     assert actor.config.continuation_plan_candidates == 1
     assert any("among 4 plans from standing" in line for line in lines)
+    assert actor.config.drift_replan_m == 0.0
     choosing = parse_settings(["--standing-plan-candidates", "3",
-                               "--continuation-plan-candidates", "2"])
+                               "--continuation-plan-candidates", "2", "--drift-replan", "1.25"])
     chooser = load_actor(settings.model_copy(update={
         "planner_dir": checkpoints / "planner", "tracker_dir": checkpoints / "tracker",
         "standing_plan_candidates": choosing.standing_plan_candidates,
-        "continuation_plan_candidates": choosing.continuation_plan_candidates}), lines.append)
+        "continuation_plan_candidates": choosing.continuation_plan_candidates,
+        "drift_replan_m": choosing.drift_replan_m}), lines.append)
     assert chooser.config.standing_plan_candidates == 3
     assert chooser.config.continuation_plan_candidates == 2
     assert any("among 3 plans from standing" in line for line in lines)
     assert any("among 2 plans where a plan continues" in line for line in lines)
+    assert chooser.config.drift_replan_m == 1.25
+    assert any("drifts 1.25 m" in line for line in lines)
     for flag, name in (("--standing-plan-candidates", "standing_plan_candidates"),
                        ("--continuation-plan-candidates", "continuation_plan_candidates")):
         with pytest.raises(ValidationError, match=name):
             parse_settings([flag, "0"])
     with pytest.raises(ValidationError, match="assist_force"):
         parse_settings(["--assist-force", "-1"])
+    with pytest.raises(ValidationError, match="drift_replan_m"):
+        parse_settings(["--drift-replan", "-0.5"])
 
 
 def test_live_sessions_do_not_choose_unless_asked(client: TestClient) -> None:

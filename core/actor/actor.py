@@ -86,6 +86,12 @@ class ActorConfig:
     # The same for the plans that continue the current one at its switch frame, scored from
     # the state the current plan is simulated ahead to (Session.continuation_candidates).
     continuation_plan_candidates: int = 1
+    # Replan from the simulated state as soon as the mean body-position error against the
+    # plan exceeds this [m] (core.actor.rollout.body_error; 0: off, plans switch only every
+    # execute_frames). A plan the body no longer follows is replaced by one sampled from
+    # where the body is, before the error grows into a fall (docs/tracker.md, session 23).
+    drift_replan_m: float = 0.0
+    drift_min_frames: int = 10  # frames of a plan executed before a drift may replace it
     min_plan_frames: int = 45  # shortest plan (1.5 s)
     max_waypoints: int = 16  # flags a session may hold
     fall_frames: int = 15  # consecutive fallen frames before the character is reset
@@ -176,10 +182,13 @@ class Actor:
         return state, np.asarray(q), np.asarray(pos), np.asarray(rot)
 
     def rollout(self, state: Any, targets: TrackTarget, fallen: int,
-                flag_xy: np.ndarray | None) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+                flag_xy: np.ndarray | None, drift_from: int | None = None
+                ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
         """Up to len(targets) <= `chunk_frames` control steps in one compiled call
         (`core.actor.rollout`), stopping after the first frame that is non-finite, ends a
-        fall (`fallen` fallen frames before it) or reaches flag_xy (2,) [m]. Without the box.
+        fall (`fallen` fallen frames before it) or reaches flag_xy (2,) [m], and, from
+        frame `drift_from` of the call on (None: never), after the first frame whose body
+        error exceeds `ActorConfig.drift_replan_m`. Without the box.
 
         targets: time-major TrackTarget (n, ...). Returns (state after the last stepped
         frame, q (m, 35), link pos (m, 13, 3), link rot (m, 13, 4)) for the m <= n frames
@@ -194,8 +203,10 @@ class Actor:
             lambda x: np.concatenate([x, np.repeat(x[-1:], self.chunk_frames - count, 0)]),
             targets)
         flag = np.zeros(2, np.float32) if flag_xy is None else np.asarray(flag_xy, np.float32)
+        drift_m = 0.0 if drift_from is None else self.config.drift_replan_m
         chunk = self._rollout(state, padded, np.int32(count), np.int32(fallen), flag,
-                              np.bool_(flag_xy is not None))
+                              np.bool_(flag_xy is not None), np.float32(drift_m),
+                              np.int32(drift_from or 0))
         stepped = int(chunk.stepped)
         return (chunk.state, np.asarray(chunk.q)[:stepped], np.asarray(chunk.link_pos)[:stepped],
                 np.asarray(chunk.link_rot)[:stepped])

@@ -5,7 +5,8 @@ A live session steps one frame per call because commands may arrive at any frame
 (`POST /generate`) nothing arrives, so the frames up to the next replanning point can run as
 one `lax.while_loop`, without a Python round trip per frame. What a session checks after
 every step is checked inside the loop too: a non-finite state, `fall_frames` fallen frames
-in a row (`core.sim.falls`), the current flag reached. The loop ends after the frame where
+in a row (`core.sim.falls`), the current flag reached, and (when the session replans on
+drift) a body error above its threshold. The loop ends after the frame where
 one of these happens, so the returned state is the state after that frame, exactly as if
 the frames had been stepped one by one, and no step is wasted. (A while loop has no reverse
 mode; nothing here needs gradients.)
@@ -36,18 +37,27 @@ class Chunk(NamedTuple):
     stepped: jax.Array  # () int32 frames stepped (<= count)
 
 
-def make_rollout(step: StepFn, fall_frames: int, reach_m: float
-                 ) -> Callable[..., Chunk]:
-    """rollout(state, targets (L, ...), count, fallen, flag_xy, has_flag) -> Chunk.
+def body_error(link_pos: jax.Array, reference_link_pos: jax.Array) -> jax.Array:
+    """(...) [m] mean distance between simulated and reference links, (..., 13, 3) each
+    (the tracker's body-position error, `core.skills.evaluate`)."""
+    return jnp.mean(jnp.linalg.norm(link_pos - reference_link_pos, axis=-1), axis=-1)
+
+
+def make_rollout(step: StepFn, fall_frames: int, reach_m: float) -> Callable[..., Chunk]:
+    """rollout(state, targets (L, ...), count, fallen, flag_xy, has_flag, drift_m, drift_from)
+    -> Chunk.
 
     step: one control step (state, target) -> (state, q, link pos, link rot).
     count: () int, frames to step at most (<= L; targets past it are ignored).
     fallen: () int, fallen frames in a row before the first frame (the session's counter).
     flag_xy: (2,) [m] the flag being headed for, checked only when has_flag.
+    drift_m: () [m] with drift_m > 0, the loop also stops after a frame from index drift_from
+    (() int) on whose `body_error` exceeds it: the session replans there.
     """
 
     def rollout(state: Any, targets: TrackTarget, count: jax.Array, fallen: jax.Array,
-                flag_xy: jax.Array, has_flag: jax.Array) -> Chunk:
+                flag_xy: jax.Array, has_flag: jax.Array, drift_m: jax.Array,
+                drift_from: jax.Array) -> Chunk:
         length = targets.joints.shape[0]
 
         def going(carry):
@@ -62,7 +72,10 @@ def make_rollout(step: StepFn, fall_frames: int, reach_m: float
             fallen = jnp.where(has_fallen(pos, target.links.pos), fallen + 1, 0)
             reached = jnp.logical_and(
                 has_flag, jnp.sum((q[:2] - flag_xy) ** 2) <= reach_m ** 2)
-            stopped = jnp.logical_or(jnp.logical_not(finite),
+            drifted = jnp.logical_and(
+                jnp.logical_and(drift_m > 0, index >= drift_from),
+                body_error(pos, target.links.pos) > drift_m)
+            stopped = jnp.logical_or(jnp.logical_or(jnp.logical_not(finite), drifted),
                                      jnp.logical_or(fallen >= fall_frames, reached))
             frames = tuple(buffer.at[index].set(value)
                            for buffer, value in zip(frames, (q, pos, rot), strict=True))

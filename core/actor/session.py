@@ -10,7 +10,10 @@ a plan of `plan_frames` is executed for `execute_frames`, then the next one, inp
 the latest `history_frames` *simulated* frames as its history, takes over, so motion of any
 length is continuous and the plan follows what really happened in the physics. The
 planner's first new frames need not continue the history's body and heading, so they are
-eased out of it over `seam_blend_frames` (`core.actor.targets.blend_seam`).
+eased out of it over `seam_blend_frames` (`core.actor.targets.blend_seam`). With
+`drift_replan_m` set, a plan is also replaced early, by one sampled from the simulated
+state, as soon as the body's error against it exceeds that distance (after at least
+`drift_min_frames` of it): the plan follows the body instead of leaving it to fall.
 
 With a planner pool, plans are computed in the background while the character keeps
 tracking the current plan; the next plan is started `lookahead_frames` early and joined at
@@ -49,6 +52,7 @@ import numpy as np
 
 from core.actor.actor import Actor
 from core.actor.plan_choice import Chooser, choose_plan, state_at_join
+from core.actor.rollout import body_error
 from core.actor.targets import (
     blend_seam,
     frame_at,
@@ -176,6 +180,9 @@ class Session:
         self._pending: Future | PlanResult | None = None
         self._pending_generation = -1
         self._pending_standing = False  # the pending plan starts from standing
+        self._pending_drift = False  # the pending plan replaces one the body drifted from
+        self._joined_cursor = 0  # the plan frame the current plan took over at
+        self._drift = 0.0  # [m] body error against the plan at the last simulated frame
         self._fallen_frames = 0
         self._events: list[dict[str, Any]] = []
         self._reset_to(np.zeros(2), 0.0)
@@ -241,8 +248,9 @@ class Session:
         self._apply_commands()
         self._join_plan(wait_at_switch and self._plan_due())
         if self._wants_next_plan():
-            self._request_plan("continue")
-            self._join_plan(wait_at_switch and self.plan is None)
+            self._request_plan("drift" if self._drifted() else "continue")
+            # A drift plan takes over where it was requested; others at the switch.
+            self._join_plan(wait_at_switch and (self.plan is None or self._pending_drift))
         return self._next_target()
 
     def end_step(self, target: TrackTarget, state: Any, q: np.ndarray, pos: np.ndarray,
@@ -259,6 +267,8 @@ class Session:
         else:
             self.state, self.q, self.pos, self.rot = state, q, pos, rot
             self.history.append(q)
+            if self.config.drift_replan_m > 0:
+                self._drift = float(body_error(pos, np.asarray(target.links.pos)))
             self._check_fall(target)
             self._check_flag()
         box = self.actor.box_pose(self.state)
@@ -288,9 +298,12 @@ class Session:
         rows = np.minimum(np.arange(first, first + count), len(self.plan.q) - 1)
         targets = jax.tree.map(lambda x: x[rows], self.plan.targets)
         flag = self.current_flag
+        drift_from = None
+        if self.config.drift_replan_m > 0 and self._pending is None:
+            drift_from = max(self._joined_cursor + self.config.drift_min_frames - first, 0)
         state, q, pos, rot = self.actor.rollout(
             self.state, targets, self._fallen_frames,
-            None if flag is None else self.waypoints[flag])
+            None if flag is None else self.waypoints[flag], drift_from)
         self._cursor = int(rows[len(q) - 1])
         frames = []
         for i in range(len(q)):
@@ -344,6 +357,7 @@ class Session:
                 self.simulated_frames, self.state, self._ahead(reason, flag_xy))
         self._pending_generation = self._generation
         self._pending_standing = len(history) == 1
+        self._pending_drift = reason == "drift"
         self._event("planning", reason=reason)
         if isinstance(self._pending, Future):
             # Superseded: if it has not started, it never will (a shared pool would
@@ -418,6 +432,7 @@ class Session:
         # (none for a plan from standing: the character stood by while it was sampled).
         cursor = result.history_frames - 1 + (self.simulated_frames - result.requested_at)
         self.plan, self._cursor = result, min(cursor, len(result.q) - 1)
+        self._joined_cursor, self._drift = self._cursor, 0.0
         self.plans_made += 1
         if self._on_plan is not None:
             self._on_plan(result)
@@ -436,14 +451,22 @@ class Session:
         return self.config.lookahead_frames if self._pool is not None else 0
 
     def _plan_due(self) -> bool:
-        return self.plan is None or self._cursor >= self._switch_frame()
+        """The pending plan is needed now: no plan, the switch frame, or a drift."""
+        return (self.plan is None or self._cursor >= self._switch_frame()
+                or (self._pending is not None and self._pending_drift))
+
+    def _drifted(self) -> bool:
+        """The body has left the current plan (`ActorConfig.drift_replan_m`)."""
+        threshold = self.config.drift_replan_m
+        return (threshold > 0 and self.plan is not None and self._drift > threshold
+                and self._cursor - self._joined_cursor >= self.config.drift_min_frames)
 
     def _wants_next_plan(self) -> bool:
         if self._pending is not None:
             return False
         if self.plan is None:
             return True
-        return self._cursor >= self._switch_frame() - self._lead()
+        return self._cursor >= self._switch_frame() - self._lead() or self._drifted()
 
     def _next_target(self) -> TrackTarget:
         if self.plan is None:
