@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
-	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured bench-tracker bench-planner bench-serving browser \
+	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
+	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
 $(INSTALLED): requirements.lock pyproject.toml
@@ -76,6 +77,15 @@ train-locomotion-captured: $(INSTALLED)
 	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) --iterations 975 --warmup 20 \
 		--init-from checkpoints/locomotion --run-dir runs/locomotion_captured \
 		--export checkpoints/locomotion_captured
+
+# The locomotion tracker tuned as captured, continued at 8 contact-solver iterations
+# (checkpoints/locomotion_continued/card.md, docs/tracker.md session 24): 650 more
+# iterations on the same clips, each at about half the cost of one at 32. About 1 h on 2 cores.
+train-locomotion-continued: $(INSTALLED)
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+		--iterations 1625 --warmup 20 --solver-iterations 8 \
+		--init-from checkpoints/locomotion_captured --run-dir runs/locomotion_continued \
+		--export checkpoints/locomotion_continued
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -40,7 +40,6 @@ from core.actor.plan_choice import (
     executed_rows,
     simulated_score,
 )
-from core.actor.rollout import body_error
 from core.actor.session import Session, first_plan_key, sample_plan
 from core.actor.targets import (
     blend_seam,
@@ -337,15 +336,6 @@ def test_a_plan_the_body_drifts_from_is_replaced_from_the_simulated_state(actor:
         a, b = steady.step(), plain.step()
         assert not _drift_frames([a])
         np.testing.assert_array_equal(a.q, b.q)
-
-
-def test_body_error_is_the_mean_link_distance():
-    pos = np.zeros((13, 3))
-    shifted = pos.copy()
-    shifted[:, 0] = 0.3
-    shifted[0] = (0.0, 0.4, 0.0)  # one link 0.4 m off, the other twelve 0.3 m
-    np.testing.assert_allclose(float(body_error(shifted, pos)), (0.4 + 12 * 0.3) / 13,
-                               rtol=1e-6)
 
 
 def test_generate_samples_plans_ahead_and_is_still_deterministic(actor: Actor):

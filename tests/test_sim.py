@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from core.character.skeleton import SKELETON
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import PerturbationConfig, is_throw_step, launch, throw
 from core.sim.simulator import (
     SimConfig,
@@ -112,6 +112,19 @@ def test_throws_happen_once_a_second():
     steps = jnp.arange(91)
     throws = np.flatnonzero(np.asarray(jax.vmap(lambda s: is_throw_step(config, s, 30.0))(steps)))
     assert throws.tolist() == [30, 60, 90]
+
+
+def test_body_error_is_the_mean_link_distance_in_numpy_and_jax():
+    pos = np.zeros((2, 13, 3))
+    shifted = pos.copy()
+    shifted[:, :, 0] = 0.3
+    shifted[1, 0] = (0.0, 0.4, 0.0)  # frame 1: one link 0.4 m off, the other twelve 0.3 m
+    expected = [0.3, (0.4 + 12 * 0.3) / 13]
+    on_host = body_error(shifted, pos)
+    assert isinstance(on_host, np.ndarray)  # no device round trip for numpy inputs
+    np.testing.assert_allclose(on_host, expected, rtol=1e-12)
+    on_device = jax.jit(body_error)(jnp.asarray(shifted), jnp.asarray(pos))
+    np.testing.assert_allclose(np.asarray(on_device), expected, rtol=1e-6)
 
 
 def test_fall_rule():

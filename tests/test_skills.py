@@ -15,7 +15,7 @@ from core.checkpoint import load_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
-from core.skills.checkpoint import export_checkpoint
+from core.skills.checkpoint import export_checkpoint, load_tracker
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
 from core.skills.references import (
@@ -356,7 +356,7 @@ def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,
                      pose_weight=0.5, clips=("walk", "run"), loop_seconds=3.0)
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
-    sim = replace(FAST_SIM, limit_total_torque=True)
+    sim = replace(FAST_SIM, limit_total_torque=True, solver_iterations=8)
     train(config, skill, sim, tmp_path, progress=False)
     resumed = train(replace(config, iterations=3), skill, sim, tmp_path, progress=False)
     assert resumed.iteration == 3
@@ -371,9 +371,10 @@ def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
     assert "--iterations 3" in card and "--batch 1 --window 2 --truncate-every 2" in card
     assert "--balance-weight 1 --pose-weight 0.5 " in card
     assert ("--lead-in 2 --action-scale 1.5 --balance-feedback --substeps 4 "
-            "--limit-total-torque --clips walk run --export") in card
+            "--solver-iterations 8 --limit-total-torque --clips walk run --export") in card
     assert "(clips walk, run; loops extended to 3 s)" in card
-    assert "torque limit on the whole PD torque" in card
+    assert "8 contact-solver iterations, torque limit on the whole PD torque" in card
+    assert load_tracker(tmp_path / "export").sim_config == sim  # simulated as trained
     assert "plus the hip and ankle balance feedback" in card
     assert "--learning-rate" not in card
     assert "balance" in load_json(tmp_path / "export" / "config.json")["final_metrics_last_50"]

@@ -1,7 +1,8 @@
 """The committed trackers: checkpoints/tracker is to keep the simulated character on the walk
 clip for 2 s (mean body-position error under 8 cm, no fall; not yet), the walk specialist
 keeps it on the walk with planted feet for 10 s, the locomotion tracker on walker_forward,
-and the locomotion tracker tuned on the clips as captured on a captured turn."""
+the locomotion tracker tuned on the clips as captured on a captured turn, and that one
+continued at 8 contact-solver iterations on the walk as captured."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import pytest
 from core.data.foot_contact import pin_feet
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.skills.checkpoint import load_tracker
 from core.skills.evaluate import make_rollout, reference
 
@@ -31,7 +32,7 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
     (q, qd, target), _ = reference(library, clip, frames, transform)
     pos = np.asarray(make_rollout(tracker, None)(q[0], qd[0], target, jax.random.PRNGKey(0)))
     ref = np.asarray(target.links.pos[1:])
-    error = np.linalg.norm(pos - ref, axis=-1).mean(axis=-1)  # (frames - 1,) mean over links
+    error = body_error(pos, ref)  # (frames - 1,) [m]
     assert np.all(np.isfinite(pos))
     assert not np.any(np.asarray(has_fallen(pos, ref)))
     assert error.mean() < max_mean_error_m, error.mean()
@@ -67,3 +68,14 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
     0.130 m)."""
     assert_walks(checkpoints / "locomotion_captured", library, 301, 0.2, None,
                  "walker_turn_right1")
+
+
+def test_continued_locomotion_tracker_walks_the_captured_walk_for_ten_seconds(
+        checkpoints: Path, library: MotionLibrary):
+    """checkpoints/locomotion_continued (session 24: locomotion_captured continued at 8
+    contact-solver iterations, which its config.json carries into the simulation) keeps the
+    character up for 10 s of the walk as captured from its first frame, where every earlier
+    committed tracker falls within 5 s (bench.tracker measured 0.181 m)."""
+    tracker = load_tracker(checkpoints / "locomotion_continued")
+    assert tracker.sim_config.solver_iterations == 8
+    assert_walks(checkpoints / "locomotion_continued", library, 301, 0.25)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from core.character.skeleton import SKELETON
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.skills.tracker import TrackTarget
 
 StepFn = Callable[[Any, TrackTarget], tuple[Any, jax.Array, jax.Array, jax.Array]]
@@ -37,12 +37,6 @@ class Chunk(NamedTuple):
     stepped: jax.Array  # () int32 frames stepped (<= count)
 
 
-def body_error(link_pos: jax.Array, reference_link_pos: jax.Array) -> jax.Array:
-    """(...) [m] mean distance between simulated and reference links, (..., 13, 3) each
-    (the tracker's body-position error, `core.skills.evaluate`)."""
-    return jnp.mean(jnp.linalg.norm(link_pos - reference_link_pos, axis=-1), axis=-1)
-
-
 def make_rollout(step: StepFn, fall_frames: int, reach_m: float) -> Callable[..., Chunk]:
     """rollout(state, targets (L, ...), count, fallen, flag_xy, has_flag, drift_m, drift_from)
     -> Chunk.
@@ -52,7 +46,7 @@ def make_rollout(step: StepFn, fall_frames: int, reach_m: float) -> Callable[...
     fallen: () int, fallen frames in a row before the first frame (the session's counter).
     flag_xy: (2,) [m] the flag being headed for, checked only when has_flag.
     drift_m: () [m] with drift_m > 0, the loop also stops after a frame from index drift_from
-    (() int) on whose `body_error` exceeds it: the session replans there.
+    (() int) on whose `core.sim.falls.body_error` exceeds it: the session replans there.
     """
 
     def rollout(state: Any, targets: TrackTarget, count: jax.Array, fallen: jax.Array,

@@ -52,7 +52,6 @@ import numpy as np
 
 from core.actor.actor import Actor
 from core.actor.plan_choice import Chooser, choose_plan, state_at_join
-from core.actor.rollout import body_error
 from core.actor.targets import (
     blend_seam,
     frame_at,
@@ -63,7 +62,7 @@ from core.actor.targets import (
     waypoint_request,
 )
 from core.rotations import heading_angle
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.sim.simulator import humanoid_q, link_frames
 from core.skills.tracker import TrackTarget
 
@@ -249,8 +248,7 @@ class Session:
         self._join_plan(wait_at_switch and self._plan_due())
         if self._wants_next_plan():
             self._request_plan("drift" if self._drifted() else "continue")
-            # A drift plan takes over where it was requested; others at the switch.
-            self._join_plan(wait_at_switch and (self.plan is None or self._pending_drift))
+            self._join_plan(wait_at_switch and self._join_at_once())
         return self._next_target()
 
     def end_step(self, target: TrackTarget, state: Any, q: np.ndarray, pos: np.ndarray,
@@ -450,10 +448,14 @@ class Session:
         """Frames before the switch at which the next plan is requested."""
         return self.config.lookahead_frames if self._pool is not None else 0
 
+    def _join_at_once(self) -> bool:
+        """The pending plan takes over as soon as it is there, not at a switch frame: there
+        is no plan, or it replaces one the body drifted from."""
+        return self.plan is None or (self._pending is not None and self._pending_drift)
+
     def _plan_due(self) -> bool:
-        """The pending plan is needed now: no plan, the switch frame, or a drift."""
-        return (self.plan is None or self._cursor >= self._switch_frame()
-                or (self._pending is not None and self._pending_drift))
+        """The pending plan is needed now: it joins at once, or the switch frame is here."""
+        return self._join_at_once() or self._cursor >= self._switch_frame()
 
     def _drifted(self) -> bool:
         """The body has left the current plan (`ActorConfig.drift_replan_m`)."""

@@ -93,7 +93,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
-SIM_FLAGS = {"substeps": "--substeps", "limit_total_torque": "--limit-total-torque"}
+SIM_FLAGS = {"substeps": "--substeps", "solver_iterations": "--solver-iterations",
+             "limit_total_torque": "--limit-total-torque"}
 
 
 def command_flags(progress: dict) -> str:
@@ -165,7 +166,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
         _start_line(progress),
         _data_line(progress),
         f"- Simulation: {progress['sim']['pipeline']}, {progress['sim']['substeps']} substeps "
-        f"per {progress['sim']['control_hz']:g} Hz control step, torque limit on "
+        f"per {progress['sim']['control_hz']:g} Hz control step, "
+        f"{progress['sim'].get('solver_iterations', SimConfig.solver_iterations)} "
+        "contact-solver iterations, torque limit on "
         + ("the whole PD torque" if progress["sim"].get("limit_total_torque")
            else "the stiffness term only"),
         _network_line(progress["skill"]),

@@ -19,7 +19,7 @@ import numpy as np
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
 from core.sim.simulator import PARKED_PROJECTILE_Q, control_step, init, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
@@ -120,7 +120,7 @@ def tracking_summary(pos: np.ndarray, ref_pos: np.ndarray, control_hz: float = 3
                      ) -> dict[str, float | bool | None]:
     """Errors and falls of a rollout: simulated and reference link positions (T, 13, 3) [m],
     frame k being the state after k + 1 control steps. A non-finite frame counts as a fall."""
-    error = np.linalg.norm(pos - ref_pos, axis=-1).mean(axis=-1)
+    error = body_error(pos, ref_pos)
     finite = bool(np.isfinite(pos).all())
     fallen = np.asarray(has_fallen(pos, ref_pos)) | ~np.isfinite(pos).all(axis=(-1, -2))
     fell = bool(fallen.any())

@@ -30,11 +30,11 @@ import optax
 from tqdm import tqdm
 
 from core.character.skeleton import SKELETON
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.sim.simulator import SimConfig, control_step, init, link_frames
 from core.skills.balance import balance_feedback
 from core.skills.tracker import TrackTarget, pd_feedforward_targets, sim_link_state
-from core.skills.train import mean_body_error, pose_error
+from core.skills.train import pose_error
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,7 @@ def make_functions(config: MPCConfig, sim_config: SimConfig, sys: Any, ref: Trac
         target = jax.tree.map(lambda x: x[t + 1], ref)
         state = control_step(sim_config, sys, state, controller_targets(state, target, offsets))
         sim = sim_link_state(state)
-        return state, (mean_body_error(sim, target.links), pose_error(sim, target.links))
+        return state, (body_error(sim.pos, target.links.pos), pose_error(sim, target.links))
 
     def window_cost(offsets: jax.Array, state: Any, t0: jax.Array) -> jax.Array:
         def body(s, xs):

@@ -32,7 +32,7 @@ from core.checkpoint import load_json, save_json
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
-from core.sim.falls import HEAD
+from core.sim.falls import HEAD, body_error
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
@@ -159,11 +159,6 @@ def pose_error(sim: LinkState, ref: LinkState) -> jax.Array:
     return _rms(local(sim), local(ref))
 
 
-def mean_body_error(sim: LinkState, ref: LinkState) -> jax.Array:
-    """Mean over links of the link-origin distance [m]."""
-    return jnp.mean(jnp.linalg.norm(sim.pos - ref.pos, axis=-1))
-
-
 def demo_replay(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
                 error: jax.Array, q: jax.Array, qd: jax.Array) -> tuple[Any, jax.Array]:
     """Demo replay: past `replay_threshold_m` of mean body error, the state restarts from the
@@ -193,7 +188,7 @@ def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: Sk
             target = jax.tree.map(lambda x: x[t + 1], targets)
             moved, _ = track(sim_config, sys, model, params, norm, state, target, z_key)
             moved, _ = demo_replay(config, sim_config, sys, moved,
-                                   mean_body_error(sim_link_state(moved), target.links),
+                                   body_error(sim_link_state(moved).pos, target.links.pos),
                                    q[t + 1], qd[t + 1])
             return jax.tree.map(lambda m, s: jnp.where(t < steps, m, s), moved, state), None
 
@@ -252,7 +247,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             reached = target.links  # the reference frame this step should arrive at
             sim = sim_link_state(state)
             terms = tracking_terms(sim, reached)
-            error = mean_body_error(sim, reached)
+            error = body_error(sim.pos, reached.pos)
             balance = balance_error(sim, reached)
             pose = pose_error(sim, reached)
             loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
@@ -461,6 +456,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plan-share", type=float, default=TrainConfig.plan_share,
                         help="fraction of the windows drawn from --plans")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
+    parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
+                        help="contact-solver iterations per physics step (cost of gradients)")
     parser.add_argument("--limit-total-torque", action="store_true",
                         help="clip the whole PD torque to the limit (DeepMimic), not only the "
                              "stiffness term (SimConfig.limit_total_torque)")
@@ -496,6 +493,7 @@ def main(argv: list[str] | None = None) -> None:
                     feedback_on_current=args.feedback_on_current,
                     residual_on_feedforward=args.residual_on_feedforward)
     sim_config = replace(SimConfig(), substeps=args.substeps,
+                         solver_iterations=args.solver_iterations,
                          limit_total_torque=args.limit_total_torque)
     saved = args.run_dir / "progress.json"
     if saved.exists():  # resuming: the run's own settings win over the defaults
