@@ -59,11 +59,16 @@ def add_actor_flags(parser: argparse.ArgumentParser,
                             help=f"ActorConfig.{name} {what}".rstrip())
 
 
+def actor_flag_values(args: argparse.Namespace, flags: tuple[str, ...] = tuple(ACTOR_FLAGS)
+                      ) -> dict[str, Any]:
+    """{ActorConfig field: value} of the parsed `flags` (added by `add_actor_flags`)."""
+    return {ACTOR_FLAGS[flag][0]: getattr(args, ACTOR_FLAGS[flag][0]) for flag in flags}
+
+
 def actor_config(args: argparse.Namespace, flags: tuple[str, ...] = tuple(ACTOR_FLAGS),
                  **fields: Any) -> ActorConfig:
     """The ActorConfig the parsed `flags` (added by `add_actor_flags`) and `fields` give."""
-    chosen = {ACTOR_FLAGS[flag][0]: getattr(args, ACTOR_FLAGS[flag][0]) for flag in flags}
-    return ActorConfig(**chosen, **fields)
+    return ActorConfig(**actor_flag_values(args, flags), **fields)
 
 
 def falls_in_plans(rollout: Rollout) -> list[str]:

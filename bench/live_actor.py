@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bench.actor import ACTOR_FLAGS, actor_config, add_actor_flags
+from bench.actor import actor_config, actor_flag_values, add_actor_flags
 from core.actor.actor import Actor
 from core.actor.session import Frame
 from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
@@ -147,8 +147,7 @@ def main() -> None:
     if args.json:
         print(json.dumps({"targets": args.targets, "seed": args.seed,
                           "seconds_allowed": args.seconds, "runs": runs,
-                          **{ACTOR_FLAGS[flag][0]: getattr(args, ACTOR_FLAGS[flag][0])
-                             for flag in LIVE_FLAGS},
+                          **actor_flag_values(args, LIVE_FLAGS),
                           "tracker": str(args.tracker), "planner": str(args.planner),
                           "bench_seconds": time.perf_counter() - start}))
 

@@ -87,7 +87,7 @@ class ActorConfig:
     # the state the current plan is simulated ahead to (Session.continuation_candidates).
     continuation_plan_candidates: int = 1
     # Replan from the simulated state as soon as the mean body-position error against the
-    # plan exceeds this [m] (core.actor.rollout.body_error; 0: off, plans switch only every
+    # plan exceeds this [m] (core.sim.falls.body_error; 0: off, plans switch only every
     # execute_frames). A plan the body no longer follows is replaced by one sampled from
     # where the body is, before the error grows into a fall (docs/tracker.md, session 23).
     drift_replan_m: float = 0.0
