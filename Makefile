@@ -39,7 +39,8 @@ lint: $(INSTALLED)
 bench-character: $(INSTALLED)
 	$(PY) -m bench.character
 
-# The committed recipe (checkpoints/tracker/card.md): 75 iterations, 6.5-13 min on 2 cores.
+# The all-clip recipe (checkpoints/tracker/card.md, session 9; not the server's tracker since
+# session 25): 75 iterations, 6.5-13 min on 2 cores.
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback --feedback-on-current \
 		--pos-weight 0.2 --pose-weight 1.0 --learning-rate 1e-4 --iterations 75 \
@@ -78,12 +79,13 @@ train-locomotion-captured: $(INSTALLED)
 		--init-from checkpoints/locomotion --run-dir runs/locomotion_captured \
 		--export checkpoints/locomotion_captured
 
-# The locomotion tracker tuned as captured, continued at 8 contact-solver iterations
-# (checkpoints/locomotion_continued/card.md, docs/tracker.md session 24): 650 more
-# iterations on the same clips, each at about half the cost of one at 32. About 1 h on 2 cores.
+# The server's tracker: the locomotion tracker tuned as captured, continued at 8
+# contact-solver iterations (checkpoints/locomotion_continued/card.md, docs/tracker.md
+# sessions 24-25): 1,075 more iterations on the same clips, each at about half the cost of
+# one at 32. About 2 h on 2 cores.
 train-locomotion-continued: $(INSTALLED)
 	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-		--iterations 1625 --warmup 20 --solver-iterations 8 \
+		--iterations 2050 --warmup 20 --solver-iterations 8 \
 		--init-from checkpoints/locomotion_captured --run-dir runs/locomotion_continued \
 		--export checkpoints/locomotion_continued
 

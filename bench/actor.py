@@ -99,7 +99,7 @@ def main() -> None:
                         help="root assist torque cap [N m] (default 0)")
     add_actor_flags(parser)
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
-                        help="tracker checkpoint directory (default: the committed one)")
+                        help="tracker checkpoint directory (default: the server's)")
     parser.add_argument("--planner", type=Path, default=PLANNER_DIR,
                         help="planner checkpoint directory (default: the committed one)")
     args = parser.parse_args()

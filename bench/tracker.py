@@ -1,4 +1,4 @@
-"""Tracker evaluation on the committed checkpoint: `python -m bench.tracker [--json]`.
+"""Tracker evaluation on the server's checkpoint: `python -m bench.tracker [--json]`.
 
 Every library clip from its first frame (cyclic clips looped to 10 s), without and with the
 paper's perturbation (a 2 kg box every second) on the locomotion clips; 5 s of random skills
@@ -51,7 +51,7 @@ def main() -> None:
                         help="track the clips with their stance feet pinned (as trained with "
                              "core.skills.train --pin-feet)")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
-                        help="checkpoint directory (default: the committed one)")
+                        help="checkpoint directory (default: the server's)")
     args = parser.parse_args()
     start = time.perf_counter()
     tracker = load_tracker(args.tracker)

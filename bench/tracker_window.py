@@ -2,7 +2,7 @@
 
     .venv/bin/python -m bench.tracker_window [--lr 3e-4 1e-4 3e-5] [--steps 12]
 
-From the committed checkpoint, the same rollout window (walk, from frame 10; no initial
+From the server's checkpoint, the same rollout window (walk, from frame 10; no initial
 noise, no demo replay, the gradient through the whole window) is optimised alone, every
 step with the same skill samples, so the loss can only move because the weights did. A
 learning rate at which even this loss does not fall steadily is too large for training on

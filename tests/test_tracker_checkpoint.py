@@ -1,8 +1,9 @@
-"""The committed trackers: checkpoints/tracker is to keep the simulated character on the walk
-clip for 2 s (mean body-position error under 8 cm, no fall; not yet), the walk specialist
-keeps it on the walk with planted feet for 10 s, the locomotion tracker on walker_forward,
-the locomotion tracker tuned on the clips as captured on a captured turn, and that one
-continued at 8 contact-solver iterations on the walk as captured."""
+"""The committed trackers: the server's (checkpoints/locomotion_continued) is to keep the
+simulated character on the walk clip for 2 s (mean body-position error under 8 cm, no fall;
+not yet: no fall, but 0.17 m), and follows the walk and a captured turn for 10 s; the walk
+specialist keeps it on the walk with planted feet for 10 s, the locomotion tracker on
+walker_forward, and the locomotion tracker tuned on the clips as captured on a captured
+turn."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from core.data.foot_contact import pin_feet
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.falls import body_error, has_fallen
-from core.skills.checkpoint import load_tracker
+from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import make_rollout, reference
 
 FRAMES = 61  # 2 s at 30 fps after the first frame
@@ -38,11 +39,12 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
     assert error.mean() < max_mean_error_m, error.mean()
 
 
-@pytest.mark.xfail(strict=True, reason="the committed tracker is under-trained (issue 3 open): "
-                   "it falls within 2 s of walking; strict, so this fails once it passes")
-def test_committed_tracker_follows_two_seconds_of_walking(checkpoints: Path,
-                                                          library: MotionLibrary):
-    assert_walks(checkpoints / "tracker", library, FRAMES, 0.08)
+@pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
+                   "it walks the 2 s without a fall at 0.17 m mean error; strict, so this "
+                   "fails once it passes")
+def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
+                                                        library: MotionLibrary):
+    assert_walks(checkpoints / DEFAULT_DIR.name, library, FRAMES, 0.08)
 
 
 def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,
@@ -70,12 +72,15 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
                  "walker_turn_right1")
 
 
-def test_continued_locomotion_tracker_walks_the_captured_walk_for_ten_seconds(
-        checkpoints: Path, library: MotionLibrary):
-    """checkpoints/locomotion_continued (session 24: locomotion_captured continued at 8
-    contact-solver iterations, which its config.json carries into the simulation) keeps the
-    character up for 10 s of the walk as captured from its first frame, where every earlier
-    committed tracker falls within 5 s (bench.tracker measured 0.181 m)."""
-    tracker = load_tracker(checkpoints / "locomotion_continued")
-    assert tracker.sim_config.solver_iterations == 8
-    assert_walks(checkpoints / "locomotion_continued", library, 301, 0.25)
+@pytest.mark.parametrize(("clip", "max_mean_error_m"), [("walk", 0.25),
+                                                      ("walker_turn_left1", 0.25)])
+def test_servers_tracker_follows_captured_locomotion_for_ten_seconds(
+        checkpoints: Path, library: MotionLibrary, clip: str, max_mean_error_m: float):
+    """The server's tracker (checkpoints/locomotion_continued, sessions 24-25:
+    locomotion_captured continued at 8 contact-solver iterations, which its config.json
+    carries into the simulation) keeps the character up for 10 s of the walk and of
+    walker_turn_left1 as captured from their first frames, where every earlier committed
+    tracker falls within 5 s (bench.tracker measured 0.195 and 0.175 m)."""
+    directory = checkpoints / DEFAULT_DIR.name
+    assert load_tracker(directory).sim_config.solver_iterations == 8
+    assert_walks(directory, library, 301, max_mean_error_m, None, clip)

@@ -65,7 +65,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="flags and sampling keys (not 0)")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of an episode")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
-                        help="tracker that executes the plans (default: the committed one)")
+                        help="tracker that executes the plans (default: the server's)")
     args = parser.parse_args()
     start = time.perf_counter()
     actor = Actor(Planner.load(), load_tracker(args.tracker))

@@ -1,4 +1,4 @@
-"""The committed tracker checkpoint: params.safetensors + config.json + card.md.
+"""A tracker checkpoint: params.safetensors + config.json + card.md.
 
 `export_checkpoint(run_dir, out_dir)` turns a training run into that directory (plus the
 training-curve PNG in docs/); `load_tracker(out_dir)` rebuilds model, params, input
@@ -20,7 +20,10 @@ from core.sim.simulator import SimConfig
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "tracker"
+# The server's tracker and every bench's default: the locomotion tracker continued at 8
+# contact-solver iterations, up longest on the clips and in the waypoint task (docs/tracker.md,
+# session 25). checkpoints/tracker is the all-clip recipe of `make train-tracker` (session 9).
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_continued"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
@@ -34,10 +37,10 @@ class LoadedTracker(NamedTuple):
 
 
 def load_tracker(directory: Path = DEFAULT_DIR) -> LoadedTracker:
-    """The tracker in `directory` (default: the committed checkpoint)."""
+    """The tracker in `directory` (default: the server's)."""
     if not (directory / "params.safetensors").exists():
-        raise FileNotFoundError(f"no tracker checkpoint in {directory}: train one with "
-                                "`make train-tracker`")
+        raise FileNotFoundError(f"no tracker checkpoint in {directory}: train one (README, "
+                                "'Retraining every checkpoint')")
     info = load_json(directory / "config.json")
     tensors = load_tensors(directory / "params.safetensors")
     skill = SkillConfig(**{**info["skill"], "hidden": tuple(info["skill"]["hidden"])})
@@ -125,7 +128,7 @@ def command_flags(progress: dict) -> str:
 def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
                       curve_png: Path | None = None) -> None:
     """Write params.safetensors, config.json and card.md for the run's latest state, and the
-    training curve: into docs/ for the committed checkpoint, beside any other export (so that
+    training curve: into docs/ for the server's checkpoint, beside any other export (so that
     exporting an experiment leaves the committed curve alone)."""
     if curve_png is None:
         committed = out_dir.resolve() == DEFAULT_DIR.resolve()
