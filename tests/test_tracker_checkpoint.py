@@ -72,15 +72,14 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
                  "walker_turn_right1")
 
 
-@pytest.mark.parametrize(("clip", "max_mean_error_m"), [("walk", 0.25),
-                                                      ("walker_turn_left1", 0.25)])
+@pytest.mark.parametrize("clip", ["walk", "walker_turn_left1"])
 def test_servers_tracker_follows_captured_locomotion_for_ten_seconds(
-        checkpoints: Path, library: MotionLibrary, clip: str, max_mean_error_m: float):
+        checkpoints: Path, library: MotionLibrary, clip: str):
     """The server's tracker (checkpoints/locomotion_continued, sessions 24-25:
     locomotion_captured continued at 8 contact-solver iterations, which its config.json
     carries into the simulation) keeps the character up for 10 s of the walk and of
-    walker_turn_left1 as captured from their first frames, where every earlier committed
-    tracker falls within 5 s (bench.tracker measured 0.195 and 0.175 m)."""
+    walker_turn_left1 as captured from their first frames, where every tracker before
+    session 24 fell within 5 s (bench.tracker measured 0.195 and 0.175 m)."""
     directory = checkpoints / DEFAULT_DIR.name
     assert load_tracker(directory).sim_config.solver_iterations == 8
-    assert_walks(directory, library, 301, max_mean_error_m, None, clip)
+    assert_walks(directory, library, 301, 0.25, None, clip)

@@ -21,8 +21,8 @@ from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
 
 # The server's tracker and every bench's default: the locomotion tracker continued at 8
-# contact-solver iterations, up longest on the clips and in the waypoint task (docs/tracker.md,
-# session 25). checkpoints/tracker is the all-clip recipe of `make train-tracker` (session 9).
+# contact-solver iterations, up longest on the locomotion clips (docs/tracker.md, session 25).
+# checkpoints/tracker is the all-clip recipe of `make train-tracker` (session 9).
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_continued"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
@@ -129,7 +129,7 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
                       curve_png: Path | None = None) -> None:
     """Write params.safetensors, config.json and card.md for the run's latest state, and the
     training curve: into docs/ for the server's checkpoint, beside any other export (so that
-    exporting an experiment leaves the committed curve alone)."""
+    exporting an experiment leaves the server tracker's curve alone)."""
     if curve_png is None:
         committed = out_dir.resolve() == DEFAULT_DIR.resolve()
         curve_png = CURVE_PNG if committed else out_dir / "training.png"
