@@ -131,8 +131,8 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
     training curve: into docs/ for the server's checkpoint, beside any other export (so that
     exporting an experiment leaves the server tracker's curve alone)."""
     if curve_png is None:
-        committed = out_dir.resolve() == DEFAULT_DIR.resolve()
-        curve_png = CURVE_PNG if committed else out_dir / "training.png"
+        servers = out_dir.resolve() == DEFAULT_DIR.resolve()
+        curve_png = CURVE_PNG if servers else out_dir / "training.png"
     from flax import serialization
 
     progress = load_json(run_dir / "progress.json")
