@@ -10,11 +10,21 @@ import numpy as np
 import pytest
 
 from core.character.skeleton import SKELETON
+from core.rotations import quat_rotate
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, is_throw_step, launch, throw
+from core.sim.perturbation import (
+    PerturbationConfig,
+    PushConfig,
+    is_throw_step,
+    launch,
+    push,
+    random_impulse,
+    throw,
+)
 from core.sim.simulator import (
     SimConfig,
     control_step,
+    init,
     link_frames,
     link_velocities,
     load_system,
@@ -105,6 +115,30 @@ def test_a_thrown_box_hits_and_pushes_the_character():
         lambda x, _: (control_step(config, sys, x, targets), x.qd[0:3]), s, None, length=20))
     _, root_vel = run(state)
     assert np.abs(np.asarray(root_vel)[:, :2]).max() > 0.1  # the pelvis got pushed
+
+
+def test_a_push_moves_the_centre_of_mass_by_impulse_over_mass():
+    """In the air (no contact), the pushed body's centre of mass drifts from the unpushed
+    one's at p / M, whatever the joints do; the impulses look like the box's hits."""
+    config = SimConfig(substeps=8)
+    sys = load_system(config)
+    standing = standing_state(config, sys)
+    aloft = init(config, sys, standing.q.at[2].add(1.0), standing.qd)
+    n = SKELETON.num_links
+    mass = sys.link.inertia.mass[:n]
+
+    def centre(state):
+        com = state.x.pos[:n] + quat_rotate(state.x.rot[:n], sys.link.inertia.transform.pos[:n])
+        return jnp.sum(mass[:, None] * com, axis=0) / jnp.sum(mass)
+
+    impulse = random_impulse(PushConfig(), jax.random.PRNGKey(0))
+    horizontal = float(jnp.linalg.norm(impulse[:2]))
+    assert 8.0 <= float(jnp.linalg.norm(impulse)) <= 13.0
+    assert float(impulse[2]) == pytest.approx(-0.3 * horizontal, rel=1e-5)
+    step = jax.jit(lambda s: control_step(config, sys, s, jnp.zeros(SKELETON.act_size)))
+    drift = centre(step(push(config, sys, aloft, impulse))) - centre(step(aloft))
+    np.testing.assert_allclose(np.asarray(drift) * config.control_hz,
+                               np.asarray(impulse) / float(jnp.sum(mass)), rtol=0.03, atol=4e-3)
 
 
 def test_throws_happen_once_a_second():

@@ -33,6 +33,7 @@ from core.skills.train import (
     make_optimizer,
     make_rollout_loss,
     pose_error,
+    push_step,
     slow_start,
     train,
 )
@@ -289,6 +290,40 @@ def test_slowed_window_starts_at_its_rate_and_catches_up_with_the_reference(libr
         np.linalg.norm(np.asarray(qd[:, :2]), axis=-1).mean(), rel=0.15)
     unit = np.linalg.norm(np.asarray(rest_links.rot), axis=-1)
     np.testing.assert_allclose(unit, 1.0, atol=1e-5)
+
+
+def test_pushes_get_their_share_of_windows_early_enough_to_recover():
+    config = replace(TrainConfig(), push_share=0.25, push_before=24)
+    steps = np.array([int(push_step(config, jax.random.PRNGKey(seed))) for seed in range(400)])
+    pushed = steps[steps >= 0]
+    assert np.all(steps[steps < 0] == -1)
+    assert 70 <= pushed.size <= 130  # about a quarter
+    assert pushed.min() == 0 and pushed.max() == 23  # uniform over [0, push_before)
+    off = replace(config, push_share=0.0)
+    assert all(int(push_step(off, jax.random.PRNGKey(seed))) == -1 for seed in range(20))
+
+
+def test_a_pushed_window_rolls_out_differently(library):
+    """A window whose pelvis is pushed at its first step rolls out differently from the
+    same window (same key) unpushed, under plain PD feed-forward (a zero decoder), and its
+    gradients stay finite. (Whether a push raises the error depends on its direction: the
+    feed-forward alone drifts, and a push can push it back.)"""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    norm = normalizer_from_bank(bank)
+    skill = replace(TINY_SKILL, residual_on_feedforward=True)
+    params = jax.tree.map(jnp.zeros_like, init_params(skill, seed=0))
+    start = jnp.asarray(int(window_starts(bank, 17)[10]))
+    sys = load_system(FAST_SIM)
+    errors = {}
+    for share in (0.0, 1.0):
+        config = replace(TrainConfig(), window=16, truncate_every=16, batch=1,
+                         push_share=share, push_before=1, replay_threshold_m=10.0)
+        loss_fn = make_rollout_loss(config, skill, FAST_SIM, sys, SkillCVAE(skill), bank, norm)
+        (_, metrics), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+            params, jax.random.PRNGKey(3), start)
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+        errors[share] = float(metrics.body_error_m)
+    assert abs(errors[1.0] - errors[0.0]) > 0.005, errors  # measured: 0.124 against 0.111 m
 
 
 def test_warm_start_fits_pd_feedforward_and_tracks_better_in_physics(library, rollout_setup):

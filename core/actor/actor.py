@@ -32,10 +32,10 @@ from core.rotations import yaw_quat
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.perturbation import PerturbationConfig, launch
 from core.sim.simulator import (
-    PARKED_PROJECTILE_Q,
     SimConfig,
     humanoid_q,
     humanoid_qd,
+    humanoid_state,
     init,
     link_frames,
     load_system,
@@ -150,10 +150,8 @@ class Actor:
         return step
 
     def _push_impl(self, state: Any, key: jax.Array) -> Any:
-        q, qd = humanoid_q(state), humanoid_qd(state)
-        lifted = init(self.box_sim_config, self.box_sys,
-                      jnp.concatenate([q, jnp.array(PARKED_PROJECTILE_Q)]),
-                      jnp.concatenate([qd, jnp.zeros(6)]))
+        lifted = humanoid_state(self.box_sim_config, self.box_sys, humanoid_q(state),
+                                humanoid_qd(state))
         return launch(self.box_sim_config, self.box_sys, lifted, self.perturbation, key)
 
     def _standing_impl(self, xy: jax.Array, yaw: jax.Array) -> Any:

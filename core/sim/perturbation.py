@@ -4,6 +4,12 @@ Each throw starts 2 m from the pelvis (horizontally, in a random direction) at a
 of 0 to 1 m above it, and flies at 5 m/s on a ballistic arc that passes through the pelvis
 (the launch velocity compensates for gravity over the flight time). The box is a real body of
 the simulation (`SimConfig(projectile=True)`) and collides with the humanoid and the floor.
+
+`push` is the box's hit without the box, for training: an instantaneous impulse on the
+pelvis. With the box in its simulation, training took four times as long per iteration
+(24.5 s against 6.6 s with pushes, docs/tracker.md): the contacts it adds to every solve.
+A hit of the box on a standing character is 7.8-13.1 N s, mostly horizontal and a little
+downward (`PushConfig`).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from core.character.skeleton import SKELETON
+from core.sim.assist import pelvis_generalized_force
 from core.sim.simulator import SimConfig, init
 
 GRAVITY = 9.81  # [m/s^2]
@@ -61,3 +68,32 @@ def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float
     the first interval on (not at t = 0)."""
     period = jnp.maximum(jnp.round(config.interval_s * control_hz), 1).astype(jnp.int32)
     return (step > 0) & (step % period == 0)
+
+
+@dataclass(frozen=True)
+class PushConfig:
+    """Impulses like the box's hits (measured on a standing character, docs/tracker.md)."""
+
+    min_impulse: float = 8.0  # [N s] magnitude, uniform in [min, max]
+    max_impulse: float = 13.0  # [N s]
+    # Downward component per unit of horizontal one: the box arrives on a falling arc.
+    downward: float = 0.3
+
+
+def random_impulse(config: PushConfig, key: jax.Array) -> jax.Array:
+    """A world-frame impulse (3,) [N s]: random horizontal direction, magnitude uniform."""
+    direction_key, size_key = jax.random.split(key)
+    angle = jax.random.uniform(direction_key, (), minval=-jnp.pi, maxval=jnp.pi)
+    size = jax.random.uniform(size_key, (), minval=config.min_impulse, maxval=config.max_impulse)
+    direction = jnp.array([jnp.cos(angle), jnp.sin(angle), -config.downward])
+    return size * direction / jnp.linalg.norm(direction)
+
+
+def push(sim: SimConfig, sys: Any, state: Any, impulse: jax.Array) -> Any:
+    """The state just after an impulse (3,) [N s] at the pelvis origin, world frame:
+    qd + M(q)^-1 J^T p (generalized pipeline, whose state carries M^-1). Contacts answer it
+    from the next physics step on."""
+    if sim.pipeline != "generalized":
+        raise ValueError("push needs the generalized pipeline's mass matrix")
+    kick = pelvis_generalized_force(sys, state.q, state.qd, impulse, jnp.zeros(3))
+    return init(sim, sys, state.q, state.qd + state.mass_mx_inv @ kick)

@@ -151,14 +151,21 @@ def link_velocities(state: Any) -> tuple[jax.Array, jax.Array]:
     return state.xd.vel[..., :n, :], state.xd.ang[..., :n, :]
 
 
+def humanoid_state(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> Any:
+    """Pipeline state of the humanoid at q (35,), qd (34,), with the box (if the config
+    has one) parked far away at rest."""
+    if config.projectile:
+        q = jnp.concatenate([q, jnp.asarray(PARKED_PROJECTILE_Q, q.dtype)])
+        qd = jnp.concatenate([qd, jnp.zeros(6, qd.dtype)])
+    return init(config, sys, q, qd)
+
+
 def standing_state(config: SimConfig, sys: Any) -> Any:
     """At rest, all angles zero, soles on the floor (the box, if any, parked far away)."""
     from core.character.mjcf import STANDING_ROOT_HEIGHT
 
-    q = jnp.zeros(sys.q_size()).at[2].set(STANDING_ROOT_HEIGHT).at[3].set(1.0)
-    if config.projectile:
-        q = q.at[SKELETON.q_size:].set(jnp.array(PARKED_PROJECTILE_Q))
-    return init(config, sys, q, jnp.zeros(sys.qd_size()))
+    q = jnp.zeros(SKELETON.q_size).at[2].set(STANDING_ROOT_HEIGHT).at[3].set(1.0)
+    return humanoid_state(config, sys, q, jnp.zeros(SKELETON.qd_size))
 
 
 # Where the box waits between throws: far off and on the floor, so it never interferes.

@@ -92,7 +92,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in",
                "slow_start_share": "--slow-start-share",
                "slow_start_ramp": "--slow-start-ramp",
-               "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share"}
+               "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share",
+               "push_share": "--push-share"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
@@ -217,6 +218,9 @@ def _data_line(progress: dict) -> str:
                      f"planner plans in {train['plans']} (made by `{about.get('command', '?')}`;"
                      f" that tracker reached {about.get('flags_reached', '?')} of "
                      f"{about.get('episodes', '?')} flags)")
+    if train.get("push_share"):
+        parts.append(f"{train['push_share']:.0%} of the windows with one push of the pelvis "
+                     "like a hit of the evaluation's box (core.sim.perturbation.push)")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 
 

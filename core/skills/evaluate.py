@@ -21,7 +21,7 @@ from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
-from core.sim.simulator import PARKED_PROJECTILE_Q, control_step, init, load_system, standing_state
+from core.sim.simulator import control_step, humanoid_state, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
 from core.skills.observation import LinkState
 from core.skills.tracker import (
@@ -46,10 +46,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
 
     @jax.jit
     def rollout(q0: jax.Array, qd0: jax.Array, ref: TrackTarget, key: jax.Array) -> jax.Array:
-        if perturbation is not None:
-            q0 = jnp.concatenate([q0, jnp.array(PARKED_PROJECTILE_Q)])
-            qd0 = jnp.concatenate([qd0, jnp.zeros(6)])
-        state = init(sim_config, sys, q0, qd0)
+        state = humanoid_state(sim_config, sys, q0, qd0)
 
         def step(carry, t):
             state, key = carry

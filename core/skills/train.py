@@ -33,6 +33,7 @@ from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD, body_error
+from core.sim.perturbation import PushConfig, push, random_impulse
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
@@ -95,6 +96,14 @@ class TrainConfig:
     # every reset, not the clips (docs/tracker.md, session 14). "" = none.
     plans: str = ""
     plan_share: float = 0.5  # fraction of windows drawn from the plans (when there are plans)
+    # Fraction of windows in which the pelvis is pushed once by an impulse like a hit of
+    # the evaluation's box (core.sim.perturbation.push, PushConfig), so that the gradient
+    # sees the recovery from a hit; trackers trained without it fall in most of the
+    # evaluation's runs with boxes thrown (docs/tracker.md). 0 = off.
+    push_share: float = 0.0
+    # The push comes at a control step uniform in [0, this) of its window, where a box
+    # thrown at the window's start would arrive (it flies 9-11 steps).
+    push_before: int = 24
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -210,14 +219,30 @@ def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
     return init(sim_config, sys, humanoid_q(state), humanoid_qd(state) * scale), scale
 
 
+def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
+    """The control step of a window at which its pelvis is pushed: uniform in
+    [0, `config.push_before`) with probability `config.push_share`, else -1 (never)."""
+    pick_key, step_key = jax.random.split(key)
+    pushed = jax.random.uniform(pick_key) < config.push_share
+    step = jax.random.randint(step_key, (), 0, config.push_before)
+    return jnp.where(pushed, step, -1)
+
+
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
                       model: SkillCVAE, bank: ReferenceBank, norm: Normalizer):
     """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
     (after the lead-in, when `config.lead_in` > 0)."""
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
+    pushes = PushConfig()
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
+        # Keys for pushes are split off only when there are pushes, so that runs without
+        # them draw exactly what they drew before pushes existed.
+        pushed_at = -1
+        if config.push_share > 0.0:
+            push_key, key = jax.random.split(key)
+            pushed_at = push_step(config, push_key)
         angle_key, rate_key = jax.random.split(noise_key)
         q0 = bank.q[start].at[7:].add(
             config.init_angle_noise * jax.random.normal(angle_key, (28,)))
@@ -242,6 +267,10 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         def step(carry, t):
             state, key = carry
             key, z_key = jax.random.split(key)
+            if config.push_share > 0.0:
+                key, impulse_key = jax.random.split(key)
+                kicked = push(sim_config, sys, state, random_impulse(pushes, impulse_key))
+                state = jax.tree.map(lambda k, s: jnp.where(t == pushed_at, k, s), kicked, state)
             target = jax.tree.map(lambda x: x[t + 1], targets)
             state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
             reached = target.links  # the reference frame this step should arrive at
@@ -455,6 +484,9 @@ def main(argv: list[str] | None = None) -> None:
                              "core.actor.collect_plans)")
     parser.add_argument("--plan-share", type=float, default=TrainConfig.plan_share,
                         help="fraction of the windows drawn from --plans")
+    parser.add_argument("--push-share", type=float, default=TrainConfig.push_share,
+                        help="fraction of windows in which the pelvis is pushed once by an "
+                             "impulse like a hit of the evaluation's box")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
                         help="contact-solver iterations per physics step (cost of gradients)")
@@ -487,7 +519,7 @@ def main(argv: list[str] | None = None) -> None:
                      slow_start_share=args.slow_start_share,
                      slow_start_ramp=args.slow_start_ramp,
                      clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
-                     plan_share=args.plan_share)
+                     plan_share=args.plan_share, push_share=args.push_share)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
