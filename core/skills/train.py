@@ -239,7 +239,6 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         noise_key, lead_key, key = jax.random.split(key, 3)
         # Keys for pushes are split off only when there are pushes, so that runs without
         # them draw exactly what they drew before pushes existed.
-        pushed_at = -1
         if config.push_share > 0.0:
             push_key, key = jax.random.split(key)
             pushed_at = push_step(config, push_key)
