@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.cpu_cores import add_cpu_cores_option, available_cores, parse_cores, pin_to_cores
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.sim.perturbation import PerturbationConfig
@@ -52,7 +53,9 @@ def main() -> None:
                              "core.skills.train --pin-feet)")
     parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR,
                         help="checkpoint directory (default: the server's)")
+    add_cpu_cores_option(parser)
     args = parser.parse_args()
+    pin_to_cores(parse_cores(args.cpu_cores))
     start = time.perf_counter()
     tracker = load_tracker(args.tracker)
     library = load_library()
@@ -112,6 +115,7 @@ def main() -> None:
         "quick": args.quick,
         "clips": list(names),
         "pinned_feet": args.pin_feet,
+        "cpu_cores": sorted(available_cores()),
         "bench_seconds": time.perf_counter() - start,
     }
     print({k: v for k, v in result.items() if k != "per_clip"})

@@ -17,6 +17,7 @@ import sys
 
 import uvicorn
 
+from core.cpu_cores import parse_cores, pin_to_cores
 from server.app import create_app
 from server.settings import Settings
 
@@ -48,6 +49,9 @@ def parse_settings(argv: list[str] | None) -> Settings:
     parser.add_argument("--drift-replan", dest="drift_replan_m", type=float,
                         help="replan as soon as the body is this far from its plan on "
                              "average [m] (default 0: off)")
+    parser.add_argument("--cpu-cores",
+                        help="CPU cores to compute on, as taskset -c names them (e.g. 0; "
+                             "default: all)")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return Settings(**overrides)
@@ -69,6 +73,8 @@ def bind(host: str, port: int, what: str) -> socket.socket:
 
 def main(argv: list[str] | None = None) -> int:
     settings = parse_settings(argv)
+    # Before anything starts JAX: XLA sizes its thread pool once, from these cores.
+    pin_to_cores(parse_cores(settings.cpu_cores))
     api_socket = bind(settings.host, settings.api_port, "API")
     if settings.viser:
         bind(settings.host, settings.viser_port, "Viser").close()  # Viser binds it itself

@@ -11,6 +11,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import PlainTextResponse
 
+from core.cpu_cores import available_cores
 from server.generation import GeneratorBusyError
 from server.runtime import RuntimeDep
 from server.schemas import GenerateRequest, GenerateResponse, Health, Info, SessionCounts
@@ -39,7 +40,8 @@ async def info(runtime: RuntimeDep) -> Info:
         tracker=_checkpoint(actor.tracker.info, settings.tracker_dir),
         actor=asdict(actor.config), versions=versions,
         settings=settings.model_dump(mode="json"),
-        sessions=SessionCounts(**runtime.sessions.counts()), warm_up_s=runtime.warm_up_s)
+        sessions=SessionCounts(**runtime.sessions.counts()), warm_up_s=runtime.warm_up_s,
+        cpu_cores=sorted(available_cores()))
 
 
 def _checkpoint(config: dict[str, Any], directory: Path) -> dict[str, Any]:

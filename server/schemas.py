@@ -185,6 +185,7 @@ class Info(BaseModel):
     settings: dict[str, Any]
     sessions: SessionCounts
     warm_up_s: dict[str, float] = Field(description="compile time per part at start-up [s]")
+    cpu_cores: list[int] = Field(description="the CPU cores the server may compute on")
 
 
 # Websocket: client -> server.

@@ -9,9 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from core.cpu_cores import parse_cores
 from core.planner.planner import DEFAULT_DIR as PLANNER_DIR
 from core.skills.checkpoint import DEFAULT_DIR as TRACKER_DIR
 
@@ -72,3 +73,12 @@ class Settings(BaseSettings):
                                       "[m]")
     jax_cache_dir: Path = Field(Path.home() / ".cache" / "insactor" / "jax",
                                 description="JAX persistent compilation cache (fast restarts)")
+    cpu_cores: str = Field("", description="CPU cores the server computes on, as `taskset -c` "
+                           "names them ('0', '0-1'; '': every core it has); pinned at start "
+                           "by `python -m server`, before JAX starts (core/cpu_cores.py)")
+
+    @field_validator("cpu_cores")
+    @classmethod
+    def _known_cores(cls, spec: str) -> str:
+        parse_cores(spec)  # ValueError (a validation error) for cores it may not run on
+        return spec

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import time
 
 import numpy as np
@@ -44,6 +45,7 @@ def test_health_info_and_pages(client: TestClient) -> None:
     assert "model" in info["planner"]["config"] and "skill" in info["tracker"]["config"]
     assert info["actor"]["ddim_steps"] == 4
     assert set(info["warm_up_s"]) >= {"planner", "tracker"}
+    assert info["cpu_cores"] == sorted(os.sched_getaffinity(0))
     landing = client.get("/")
     assert landing.status_code == 200 and "/ws.html" in landing.text
     assert "new WebSocket" in client.get("/ws.html").text

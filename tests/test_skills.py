@@ -386,6 +386,26 @@ def test_plans_join_the_bank_and_get_their_share_of_windows(library: MotionLibra
     assert drawn == {1, 2}
 
 
+def test_clip_weights_draw_each_clip_in_proportion(library: MotionLibrary):
+    bank = build_bank(library, loop_seconds=3.0, names=("walk", "run", "walker_forward"))
+    clip = np.asarray(bank.clip_id)
+    length = 20
+    key = jax.random.PRNGKey(2)
+    # The clips have different numbers of windows, so uniform over frames is not a third each.
+    per_clip = np.bincount(clip[window_starts(bank, length)], minlength=3)
+    uniform = np.bincount(clip[np.asarray(make_start_sampler(bank, length, 0.0)(key, 6000))],
+                          minlength=3) / 6000
+    np.testing.assert_allclose(uniform, per_clip / per_clip.sum(), atol=0.02)
+    weights = (1.0, 3.0, 0.0)
+    starts = np.asarray(make_start_sampler(bank, length, 0.0, weights)(key, 6000))
+    share = np.bincount(clip[starts], minlength=3) / 6000
+    expect = per_clip * np.asarray(weights) / (per_clip * np.asarray(weights)).sum()
+    np.testing.assert_allclose(share, expect, atol=0.02)
+    assert share[2] == 0.0 and np.all(clip[starts] == clip[starts + length - 1])
+    with pytest.raises(ValueError, match="2 clip weights for 3 clips"):
+        make_start_sampler(bank, length, 0.0, (1.0, 2.0))
+
+
 def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
     config = replace(TrainConfig(), iterations=2, batch=1, window=2, truncate_every=2,
                      checkpoint_every=1, warm_start_steps=3, balance_weight=1.0, lead_in=2,

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from core.character.skeleton import SKELETON
 from core.rotations import heading_angle, quat_conj, quat_rotate, yaw_quat
@@ -29,7 +30,9 @@ HIP = {side: SKELETON.q_slices[SKELETON.index(f"{side}_thigh")].start - 7 for si
 # Index of each ankle's first hinge; its hinges are Z, X, Y in the shin frame.
 ANKLE = {side: SKELETON.q_slices[SKELETON.index(f"{side}_foot")].start - 7 for side in SIDES}
 FOOT = {side: SKELETON.index(f"{side}_foot") for side in SIDES}
-UP = jnp.array([0.0, 0.0, 1.0])
+# NumPy, not JAX: a module-level JAX array would start JAX at import, before a process
+# could pin its cores (core/cpu_cores.py).
+UP = np.array([0.0, 0.0, 1.0], np.float32)
 # [m] a reference foot whose origin (the ankle) is below this counts as planted: standing
 # flat it is 5.0 cm up, 5.8 cm at the lowest of the walk (heel and toe rolls, the capture's
 # 1 cm float), swinging 8-27 cm.

@@ -111,22 +111,37 @@ def window_starts(bank: ReferenceBank, length: int) -> np.ndarray:
     return starts[clip[starts] == clip[starts + length - 1]]
 
 
-def make_start_sampler(bank: ReferenceBank, length: int, plan_share: float
+def make_start_sampler(bank: ReferenceBank, length: int, plan_share: float,
+                       clip_weights: Sequence[float] = ()
                        ) -> Callable[[jax.Array, int], jax.Array]:
-    """sample(key, n) -> (n,) window starts of `length` frames: uniform over the library
-    clips' frames, and with probability `plan_share` per window over the plans' instead
-    (when the bank has any that are long enough)."""
+    """sample(key, n) -> (n,) window starts of `length` frames: over the library clips'
+    frames, uniform or with each clip's frames drawn in proportion to its entry of
+    `clip_weights` (one per library clip, in the bank's order; empty = all equal), and with
+    probability `plan_share` per window over the plans' instead (when the bank has any that
+    are long enough)."""
     starts = window_starts(bank, length)
     from_plan = np.asarray(bank.clip_id)[starts] >= bank.num_library_clips
     clip_starts, plan_starts = jnp.asarray(starts[~from_plan]), jnp.asarray(starts[from_plan])
+    if len(clip_weights) not in (0, bank.num_library_clips):
+        raise ValueError(f"{len(clip_weights)} clip weights for "
+                         f"{bank.num_library_clips} clips")
+    # Without weights the draw is the one runs made before weights existed (no `p`).
+    start_p = None
+    if clip_weights:
+        weight = np.asarray(clip_weights, np.float64)[np.asarray(bank.clip_id)[starts[~from_plan]]]
+        start_p = jnp.asarray(weight / weight.sum(), jnp.float32)
+
+    def draw_clip_starts(key: jax.Array, n: int) -> jax.Array:
+        return jax.random.choice(key, clip_starts, (n,), p=start_p)
+
     if len(plan_starts) == 0 or plan_share <= 0.0:
-        return lambda key, n: jax.random.choice(key, clip_starts, (n,))
+        return draw_clip_starts
 
     def sample(key: jax.Array, n: int) -> jax.Array:
         share_key, plan_key, clip_key = jax.random.split(key, 3)
         pick_plan = jax.random.uniform(share_key, (n,)) < plan_share
         return jnp.where(pick_plan, jax.random.choice(plan_key, plan_starts, (n,)),
-                         jax.random.choice(clip_key, clip_starts, (n,)))
+                         draw_clip_starts(clip_key, n))
 
     return sample
 

@@ -29,6 +29,7 @@ from flax import serialization
 from tqdm import tqdm
 
 from core.checkpoint import load_json, save_json
+from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
@@ -88,6 +89,10 @@ class TrainConfig:
     # Library clips the windows are drawn from; empty = every clip, mirrored included. One
     # clip makes a specialist, DiffMimic's setting (one policy per motion).
     clips: tuple[str, ...] = ()
+    # Sampling weight of each of `clips`' windows, in their order (empty = all equal): a
+    # clip weighted 2 gets twice the windows of one weighted 1, e.g. to keep the turns
+    # that a run with pushes traded away (docs/tracker.md, session 26).
+    clip_weights: tuple[float, ...] = ()
     # Hold each stance foot's ankle where it settles (core.data.foot_contact.pin_feet): the
     # captured stance feet slide, which a simulated foot cannot follow (docs/tracker.md).
     pin_feet: bool = False
@@ -268,8 +273,12 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             key, z_key = jax.random.split(key)
             if config.push_share > 0.0:
                 key, impulse_key = jax.random.split(key)
-                kicked = push(sim_config, sys, state, random_impulse(pushes, impulse_key))
-                state = jax.tree.map(lambda k, s: jnp.where(t == pushed_at, k, s), kicked, state)
+                # A branch, not a select: the windows run one after another (lax.map), so
+                # the push's mass-matrix solve is paid once per window, not every step.
+                state = jax.lax.cond(
+                    t == pushed_at,
+                    lambda s: push(sim_config, sys, s, random_impulse(pushes, impulse_key)),
+                    lambda s: s, state)
             target = jax.tree.map(lambda x: x[t + 1], targets)
             state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
             reached = target.links  # the reference frame this step should arrive at
@@ -362,7 +371,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     # this run draws from.
     norm = normalizer_from_bank(bank) if loaded is None else loaded.norm
     sample_starts = make_start_sampler(bank, config.lead_in + config.window + 1,
-                                       config.plan_share)
+                                       config.plan_share, config.clip_weights)
     sys = load_system(sim_config)
     model = SkillCVAE(skill)
     optimizer = make_optimizer(config)
@@ -475,6 +484,9 @@ def main(argv: list[str] | None = None) -> None:
                              "reach full speed over this many steps (0: as it is)")
     parser.add_argument("--clips", nargs="+", default=[],
                         help="train on these library clips only (default: all of them)")
+    parser.add_argument("--clip-weights", type=float, nargs="+", default=[],
+                        help="sampling weight of each of --clips' windows, in their order "
+                             "(default: all equal)")
     parser.add_argument("--pin-feet", action="store_true",
                         help="train on the clips with their stance feet pinned "
                              "(core.data.foot_contact)")
@@ -508,7 +520,9 @@ def main(argv: list[str] | None = None) -> None:
                              "the committed one)")
     parser.add_argument("--export", type=Path, default=None,
                         help="after training, write the checkpoint directory here")
+    add_cpu_cores_option(parser)
     args = parser.parse_args(argv)
+    pin_to_cores(parse_cores(args.cpu_cores))
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, warmup=args.warmup,
@@ -517,7 +531,8 @@ def main(argv: list[str] | None = None) -> None:
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
                      slow_start_share=args.slow_start_share,
                      slow_start_ramp=args.slow_start_ramp,
-                     clips=tuple(args.clips), pin_feet=args.pin_feet, plans=args.plans,
+                     clips=tuple(args.clips), clip_weights=tuple(args.clip_weights),
+                     pin_feet=args.pin_feet, plans=args.plans,
                      plan_share=args.plan_share, push_share=args.push_share)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
@@ -532,6 +547,7 @@ def main(argv: list[str] | None = None) -> None:
         # Runs saved before the balance term and the lead-in existed trained without them.
         saved_train = {"balance_weight": 0.0, "lead_in": 0, **data["train"]}
         saved_train["clips"] = tuple(saved_train.get("clips", ()))
+        saved_train["clip_weights"] = tuple(saved_train.get("clip_weights", ()))
         config = replace(TrainConfig(**saved_train), iterations=args.iterations)
         skill = SkillConfig(**{**data["skill"], "hidden": tuple(data["skill"]["hidden"])})
         sim_config = SimConfig(**data["sim"])
