@@ -120,7 +120,8 @@ def make_start_sampler(bank: ReferenceBank, length: int, plan_share: float,
     probability `plan_share` per window over the plans' instead (when the bank has any that
     are long enough)."""
     starts = window_starts(bank, length)
-    from_plan = np.asarray(bank.clip_id)[starts] >= bank.num_library_clips
+    start_clip = np.asarray(bank.clip_id)[starts]
+    from_plan = start_clip >= bank.num_library_clips
     clip_starts, plan_starts = jnp.asarray(starts[~from_plan]), jnp.asarray(starts[from_plan])
     if len(clip_weights) not in (0, bank.num_library_clips):
         raise ValueError(f"{len(clip_weights)} clip weights for "
@@ -128,7 +129,7 @@ def make_start_sampler(bank: ReferenceBank, length: int, plan_share: float,
     # Without weights the draw is the one runs made before weights existed (no `p`).
     start_p = None
     if clip_weights:
-        weight = np.asarray(clip_weights, np.float64)[np.asarray(bank.clip_id)[starts[~from_plan]]]
+        weight = np.asarray(clip_weights, np.float64)[start_clip[~from_plan]]
         start_p = jnp.asarray(weight / weight.sum(), jnp.float32)
 
     def draw_clip_starts(key: jax.Array, n: int) -> jax.Array:
