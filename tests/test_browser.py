@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from core.viz.cdp import Browser
 from core.viz.humanoid import LEFT_COLOR, RIGHT_COLOR, TORSO_COLOR
@@ -66,7 +67,8 @@ def colour_mask(image: np.ndarray, rgb: tuple[int, int, int]) -> np.ndarray:
     return close & (total[..., 0] > 120)
 
 
-def test_viser_tab_takes_an_instruction_and_a_flag(served, page: Browser) -> None:
+def test_viser_tab_takes_an_instruction_and_a_flag(served, page: Browser,
+                                                    tmp_path) -> None:
     settings, runtime = served
     page.navigate(f"http://{settings.host}:{settings.viser_port}/?fixedDpr=1")
     (tab,) = wait_until(lambda: runtime.sessions.live("viser"), "the tab's session")
@@ -84,6 +86,17 @@ def test_viser_tab_takes_an_instruction_and_a_flag(served, page: Browser) -> Non
     page.press_enter()
     wait_until(lambda: tab.session.instruction == text, "the typed instruction")
 
+    # Hold the camera still, so that the flag stays where it is clicked: a camera following
+    # the character can leave the flag behind before a slow machine draws it.
+    page.wait_for("""(() => {
+        const label = [...document.querySelectorAll('label')]
+            .find((l) => l.textContent.trim() === 'Follow camera');
+        const box = label && [...document.querySelectorAll('input[type=checkbox]')]
+            .find((i) => label.compareDocumentPosition(i) & Node.DOCUMENT_POSITION_FOLLOWING);
+        if (!box) return false;
+        if (box.checked) box.click();
+        return !box.checked; })()""", TIMEOUT_S)
+
     # Click the ground in front of the camera: a flag there.
     width, height = page.evaluate("[innerWidth, innerHeight]")
     page.click(0.3 * width, 0.85 * height)
@@ -91,13 +104,25 @@ def test_viser_tab_takes_an_instruction_and_a_flag(served, page: Browser) -> Non
     x, y = tab.session.waypoints[0]
     assert abs(x) < 10 and abs(y) < 10
 
+    seen: dict[str, object] = {}
+
     def scene_shows_both() -> bool:
         shot = page.screenshot()[:, :CANVAS_RIGHT]
         flag = colour_mask(shot, FLAG_COLOR).sum()
         body = sum(colour_mask(shot, c).sum() for c in (TORSO_COLOR, RIGHT_COLOR, LEFT_COLOR))
+        seen.update(shot=shot, flag=int(flag), body=int(body))
         return flag > 40 and body > 200
 
-    wait_until(scene_shows_both, "a screenshot with the humanoid and the flag")
+    try:
+        wait_until(scene_shows_both, "a screenshot with the humanoid and the flag")
+    except TimeoutError:
+        # Keep what the browser last drew, so that a failure on CI can be looked at.
+        Image.fromarray(seen["shot"]).save(tmp_path / "last_screenshot.png")
+        state = tab.session
+        raise AssertionError(
+            f"last screenshot ({tmp_path / 'last_screenshot.png'}): {seen['flag']} flag "
+            f"pixels (need > 40), {seen['body']} humanoid pixels (need > 200); session "
+            f"instruction {state.instruction!r}, waypoints {state.waypoints}") from None
 
 
 def test_landing_page_and_ws_client_stream(served, page: Browser) -> None:
