@@ -35,6 +35,16 @@ from core.skills.evaluate import (
 START_NOISE = 0.01  # [rad] joint noise of the extra starts (--starts)
 
 
+def perturbed_summary(runs: list[dict]) -> dict:
+    """One clip's `ClipEvaluator.run`s with boxes thrown: how many, how many fell, how long
+    each stayed up [s] and the mean of that. The time up is finer than the count: with a box
+    thrown every second from 1 s, a run that falls at 9 s took about eight hits, one that
+    falls at 1.5 s one."""
+    up = [time_up(run) for run in runs]
+    return {"runs": len(runs), "falls": int(sum(run["fell"] for run in runs)),
+            "time_up_s": up, "mean_time_up_s": float(np.mean(up))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true")
@@ -88,14 +98,13 @@ def main() -> None:
             print(f"{name:28s} first falls {np.round(first_falls[name], 2).tolist()} s",
                   flush=True)
     perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
-    perturbed, perturbed_falls = {}, 0
+    perturbed = {}
     for clip in (c for c in LOCOMOTION if args.clips is None or c in names):
-        falls = sum(int(perturbed_eval.run(library, clip, seed=1000 + k,
-                                           transform=transform)["fell"])
-                    for k in range(runs))
-        perturbed[clip] = {"runs": runs, "falls": falls}
-        perturbed_falls += falls
-        print(f"perturbed {clip:18s} falls {falls}/{runs}", flush=True)
+        perturbed[clip] = perturbed_summary(
+            [perturbed_eval.run(library, clip, seed=1000 + k, transform=transform)
+             for k in range(runs)])
+        print(f"perturbed {clip:18s} falls {perturbed[clip]['falls']}/{runs}, up "
+              f"{perturbed[clip]['mean_time_up_s']:.2f} s on average", flush=True)
     loco = [per_clip[n] for n in loco_names]
     result = {
         "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
@@ -105,8 +114,11 @@ def main() -> None:
         "locomotion_first_fall_mean_s": (float(np.mean(list(first_falls.values())))
                                          if first_falls else None),
         "starts": args.starts,
-        "perturbed_locomotion_falls": perturbed_falls,
+        "perturbed_locomotion_falls": sum(c["falls"] for c in perturbed.values()),
         "perturbed_runs": runs * len(perturbed),
+        "perturbed_mean_time_up_s": (
+            float(np.mean([t for c in perturbed.values() for t in c["time_up_s"]]))
+            if perturbed else None),
         "perturbed": perturbed,
         "random_skills": random_skills(tracker),
         **tracking_speed(tracker, library),

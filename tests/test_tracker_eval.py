@@ -60,6 +60,18 @@ def test_the_bench_refuses_clips_the_library_does_not_have(monkeypatch, capsys):
     assert "unknown clips: ['moonwalk']" in capsys.readouterr().err
 
 
+def test_perturbed_summary_counts_falls_and_time_up():
+    from bench.tracker import perturbed_summary
+
+    runs = [{"fell": True, "first_fall_s": 2.5, "seconds": 10.0},
+            {"fell": False, "first_fall_s": None, "seconds": 10.0},
+            {"fell": True, "first_fall_s": 0.5, "seconds": 10.0}]
+    summary = perturbed_summary(runs)
+    assert summary["runs"] == 3 and summary["falls"] == 2
+    assert summary["time_up_s"] == [2.5, 10.0, 0.5]  # a run that stays up counts its length
+    assert summary["mean_time_up_s"] == pytest.approx(13.0 / 3)
+
+
 def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
         library: MotionLibrary, checkpoints: Path):
     from bench.slow_starts import phase_starts, slowed_references, track_slowed
