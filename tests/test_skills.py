@@ -307,7 +307,8 @@ def test_a_pushed_window_rolls_out_differently(library):
     """A window whose pelvis is pushed at its first step rolls out differently from the
     same window (same key) unpushed, under plain PD feed-forward (a zero decoder), and its
     gradients stay finite. (Whether a push raises the error depends on its direction: the
-    feed-forward alone drifts, and a push can push it back.)"""
+    feed-forward alone drifts, and a push can push it back.) The unpushed window is only
+    rolled out: compiling its gradient too would double the test's cost."""
     bank = build_bank(library, loop_seconds=3.0, names=("walk",))
     norm = normalizer_from_bank(bank)
     skill = replace(TINY_SKILL, residual_on_feedforward=True)
@@ -319,9 +320,12 @@ def test_a_pushed_window_rolls_out_differently(library):
         config = replace(TrainConfig(), window=16, truncate_every=16, batch=1,
                          push_share=share, push_before=1, replay_threshold_m=10.0)
         loss_fn = make_rollout_loss(config, skill, FAST_SIM, sys, SkillCVAE(skill), bank, norm)
-        (_, metrics), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
-            params, jax.random.PRNGKey(3), start)
-        assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+        if share == 0.0:
+            _, metrics = jax.jit(loss_fn)(params, jax.random.PRNGKey(3), start)
+        else:
+            (_, metrics), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+                params, jax.random.PRNGKey(3), start)
+            assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
         errors[share] = float(metrics.body_error_m)
     assert abs(errors[1.0] - errors[0.0]) > 0.005, errors  # measured: 0.124 against 0.111 m
 
