@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +15,7 @@ from core.checkpoint import load_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
-from core.skills.checkpoint import export_checkpoint, load_tracker
+from core.skills.checkpoint import _data_line, command_flags, export_checkpoint, load_tracker
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
 from core.skills.references import (
@@ -408,6 +408,19 @@ def test_clip_weights_draw_each_clip_in_proportion(library: MotionLibrary):
     assert share[2] == 0.0 and np.all(clip[starts] == clip[starts + length - 1])
     with pytest.raises(ValueError, match="2 clip weights for 3 clips"):
         make_start_sampler(bank, length, 0.0, (1.0, 2.0))
+
+
+def test_the_card_names_the_clip_weights():
+    """A weighted run's card reproduces its weights: the command line and the data line."""
+    train_config = replace(TrainConfig(), clips=("walk", "run"), clip_weights=(1.0, 2.5))
+    progress = {"train": json.loads(json.dumps(asdict(train_config))),  # as progress.json
+                "skill": asdict(SkillConfig()), "sim": asdict(SimConfig()),
+                "library_hash": "0123", "iteration": 10}
+    assert command_flags(progress).endswith(" --clips walk run --clip-weights 1 2.5")
+    assert "windows drawn by clip in the ratio 1:2.5" in _data_line(progress)
+    progress["train"]["clip_weights"] = []
+    assert "--clip-weights" not in command_flags(progress)
+    assert "ratio" not in _data_line(progress)
 
 
 def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):

@@ -121,6 +121,9 @@ def command_flags(progress: dict) -> str:
              if name in progress[group] and progress[group][name] != getattr(defaults, name)]
     if progress["train"].get("clips"):
         flags.append(" --clips " + " ".join(progress["train"]["clips"]))
+    if progress["train"].get("clip_weights"):
+        flags.append(" --clip-weights " + " ".join(f"{w:g}" for w in
+                                                   progress["train"]["clip_weights"]))
     if progress.get("init_from"):
         flags.append(f" --init-from {progress['init_from']}")
     return "".join(flags)
@@ -210,6 +213,9 @@ def _data_line(progress: dict) -> str:
     parts = [f"clips {', '.join(train['clips'])}" if train.get("clips")
              else "all 40 clips, mirrored included",
              f"loops extended to {train['loop_seconds']:g} s"]
+    if train.get("clip_weights"):
+        parts.append("windows drawn by clip in the ratio "
+                     + ":".join(f"{w:g}" for w in train["clip_weights"]))
     if train.get("pin_feet"):
         parts.append("stance feet pinned by core/data/foot_contact.py")
     if train.get("plans"):
