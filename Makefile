@@ -7,6 +7,7 @@ INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
+	train-locomotion-pushed \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -88,6 +89,14 @@ train-locomotion-continued: $(INSTALLED)
 		--iterations 2050 --warmup 20 --solver-iterations 8 \
 		--init-from checkpoints/locomotion_captured --run-dir runs/locomotion_continued \
 		--export checkpoints/locomotion_continued
+
+# Session 30: the server's tracker with half the windows pushed, the right turns weighted.
+train-locomotion-pushed: $(INSTALLED)
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 \
+		--iterations 3000 --warmup 20 --solver-iterations 8 \
+		--init-from checkpoints/locomotion_continued --run-dir runs/locomotion_pushed \
+		--export checkpoints/locomotion_pushed
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -3,7 +3,8 @@ simulated character on the walk clip for 2 s (mean body-position error under 8 c
 not yet: no fall, but 0.17 m), and follows the walk and a captured turn for 10 s; the walk
 specialist keeps it on the walk with planted feet for 10 s, the locomotion tracker on
 walker_forward, and the locomotion tracker tuned on the clips as captured on a captured
-turn."""
+turn; the tracker trained with pushes follows the second right turn and stays up under
+thrown boxes more often than the server's."""
 
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ from core.data.foot_contact import pin_feet
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.falls import body_error, has_fallen
+from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
-from core.skills.evaluate import make_rollout, reference
+from core.skills.evaluate import ClipEvaluator, make_rollout, reference
 
 FRAMES = 61  # 2 s at 30 fps after the first frame
 
@@ -83,3 +85,28 @@ def test_servers_tracker_follows_captured_locomotion_for_ten_seconds(
     directory = checkpoints / DEFAULT_DIR.name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
+
+
+def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
+        checkpoints: Path, library: MotionLibrary):
+    """checkpoints/locomotion_pushed (session 30: the server's tracker trained 950
+    iterations more with half the windows pushed and walker_turn_right1 weighted 3x) keeps
+    the character up for 10 s of walker_turn_right1 as captured from its first frame, the
+    turn that training with pushes lost before (bench.tracker measured 0.052 m; the
+    server's tracker 0.107 m)."""
+    assert_walks(checkpoints / "locomotion_pushed", library, 301, 0.08, None,
+                 "walker_turn_right1")
+
+
+def test_pushed_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
+                                                   library: MotionLibrary):
+    """With the evaluation's boxes thrown every second, checkpoints/locomotion_pushed stays
+    up the whole 10 s of walker_forward in at least 2 of bench.tracker's first 5 runs
+    (seeds 1000-1004; measured 3, and 6 of all 10), where the server's tracker stays up in
+    1 of those 5 (1 of 10; bench.tracker, session 30). One tracker only: each compiles its
+    perturbed rollout anew, and two cost 140 s."""
+    evaluator = ClipEvaluator(load_tracker(checkpoints / "locomotion_pushed"),
+                              PerturbationConfig())
+    runs = [evaluator.run(library, "walker_forward", seed=1000 + k) for k in range(5)]
+    assert all(np.isfinite(r["mean_error_m"]) for r in runs)
+    assert sum(not r["fell"] for r in runs) >= 2, [r["first_fall_s"] for r in runs]
