@@ -4,7 +4,7 @@ not yet: no fall, but 0.17 m), and follows the walk and a captured turn for 10 s
 specialist keeps it on the walk with planted feet for 10 s, the locomotion tracker on
 walker_forward, and the locomotion tracker tuned on the clips as captured on a captured
 turn; the tracker trained with pushes follows the second right turn and stays up under
-thrown boxes more often than the server's."""
+thrown boxes in at least 2 of 5 runs (the server's tracker, benched, in 1)."""
 
 from __future__ import annotations
 
