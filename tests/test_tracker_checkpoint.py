@@ -1,10 +1,11 @@
-"""The committed trackers: the server's (checkpoints/locomotion_continued) is to keep the
-simulated character on the walk clip for 2 s (mean body-position error under 8 cm, no fall;
-not yet: no fall, but 0.17 m), and follows the walk and a captured turn for 10 s; the walk
-specialist keeps it on the walk with planted feet for 10 s, the locomotion tracker on
-walker_forward, and the locomotion tracker tuned on the clips as captured on a captured
-turn; the tracker trained with pushes follows the second right turn and stays up under
-thrown boxes in at least 2 of 5 runs (the server's tracker, benched, in 1)."""
+"""The committed trackers: the server's (checkpoints/locomotion_pushed since session 31) is
+to keep the simulated character on the walk clip for 2 s (mean body-position error under
+8 cm, no fall; not yet: no fall, but 0.17 m), follows the walk, a captured left turn and
+the second right turn for 10 s, and stays up under thrown boxes in at least 2 of 5 runs
+(the tracker it was trained from, benched, in 1); the walk specialist keeps it on the walk
+with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
+tracker tuned on the clips as captured on a captured turn, and the server's tracker before
+session 31 on the walk."""
 
 from __future__ import annotations
 
@@ -74,26 +75,29 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
                  "walker_turn_right1")
 
 
-@pytest.mark.parametrize("clip", ["walk", "walker_turn_left1"])
-def test_servers_tracker_follows_captured_locomotion_for_ten_seconds(
-        checkpoints: Path, library: MotionLibrary, clip: str):
-    """The server's tracker (checkpoints/locomotion_continued, sessions 24-25:
-    locomotion_captured continued at 8 contact-solver iterations, which its config.json
-    carries into the simulation) keeps the character up for 10 s of the walk and of
-    walker_turn_left1 as captured from their first frames, where every tracker before
-    session 24 fell within 5 s (bench.tracker measured 0.195 and 0.175 m)."""
-    directory = checkpoints / DEFAULT_DIR.name
+@pytest.mark.parametrize(("name", "clip"), [("locomotion_continued", "walk"),
+                                          (DEFAULT_DIR.name, "walk"),
+                                          (DEFAULT_DIR.name, "walker_turn_left1")])
+def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_seconds(
+        checkpoints: Path, library: MotionLibrary, name: str, clip: str):
+    """checkpoints/locomotion_continued (sessions 24-25: locomotion_captured continued at 8
+    contact-solver iterations, which its config.json carries into the simulation; the
+    server's tracker in sessions 25-30) and the server's tracker trained from it keep the
+    character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
+    from their first frames, where every tracker before session 24 fell within 5 s
+    (bench.tracker, session 30: walk 0.199 / 0.208 m, walker_turn_left1 - / 0.136 m)."""
+    directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
 
 
 def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
         checkpoints: Path, library: MotionLibrary):
-    """checkpoints/locomotion_pushed (session 30: the server's tracker trained 950
-    iterations more with half the windows pushed and walker_turn_right1 weighted 3x) keeps
-    the character up for 10 s of walker_turn_right1 as captured from its first frame, the
-    turn that training with pushes lost before (bench.tracker measured 0.052 m; the
-    server's tracker 0.107 m)."""
+    """checkpoints/locomotion_pushed (session 30: locomotion_continued trained 950
+    iterations more with half the windows pushed and walker_turn_right1 weighted 3x; the
+    server's since session 31) keeps the character up for 10 s of walker_turn_right1 as
+    captured from its first frame, the turn that training with pushes lost before
+    (bench.tracker measured 0.052 m; locomotion_continued 0.107 m)."""
     assert_walks(checkpoints / "locomotion_pushed", library, 301, 0.08, None,
                  "walker_turn_right1")
 
@@ -102,7 +106,7 @@ def test_pushed_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                    library: MotionLibrary):
     """With the evaluation's boxes thrown every second, checkpoints/locomotion_pushed stays
     up the whole 10 s of walker_forward in at least 2 of bench.tracker's first 5 runs
-    (seeds 1000-1004; measured 3, and 6 of all 10), where the server's tracker stays up in
+    (seeds 1000-1004; measured 3, and 6 of all 10), where locomotion_continued stays up in
     1 of those 5 (1 of 10; bench.tracker, session 30). One tracker only: each compiles its
     perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / "locomotion_pushed"),

@@ -20,10 +20,11 @@ from core.sim.simulator import SimConfig
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
 
-# The server's tracker and every bench's default: the locomotion tracker continued at 8
-# contact-solver iterations, up longest on the locomotion clips (docs/tracker.md, session 25).
-# checkpoints/tracker is the all-clip recipe of `make train-tracker` (session 9).
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_continued"
+# The server's tracker and every bench's default: the locomotion tracker trained with half
+# its windows pushed, the fewest falls under thrown boxes and the most flags reached, offline
+# and live (docs/tracker.md, sessions 30-31). checkpoints/tracker is the all-clip recipe of
+# `make train-tracker` (session 9).
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_pushed"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
