@@ -29,6 +29,7 @@ from core.skills.train import (
     TrainConfig,
     balance_error,
     init_params,
+    is_push,
     make_lead_in,
     make_optimizer,
     make_rollout_loss,
@@ -301,6 +302,30 @@ def test_pushes_get_their_share_of_windows_early_enough_to_recover():
     assert pushed.min() == 0 and pushed.max() == 23  # uniform over [0, push_before)
     off = replace(config, push_share=0.0)
     assert all(int(push_step(off, jax.random.PRNGKey(seed))) == -1 for seed in range(20))
+
+
+def test_a_window_is_pushed_again_every_push_every_steps():
+    """With `push_every` a pushed window is pushed at its first step and every push_every
+    steps after, like the evaluation's box each second; unpushed windows never; without
+    it, once. Its card says so."""
+    steps = jnp.arange(48)
+
+    def pushes(config: TrainConfig, first: int) -> list[int]:
+        return np.flatnonzero(np.asarray(is_push(config, jnp.int32(first), steps))).tolist()
+
+    again = replace(TrainConfig(), push_share=0.5, push_every=30)
+    assert pushes(again, 5) == [5, 35]
+    assert pushes(again, 20) == [20]  # the second would come after the window
+    assert pushes(again, -1) == []
+    once = replace(again, push_every=0)
+    assert pushes(once, 5) == [5] and pushes(once, -1) == []
+    progress = {"train": json.loads(json.dumps(asdict(again))), "skill": asdict(SkillConfig()),
+                "sim": asdict(SimConfig()), "library_hash": "0123", "iteration": 10}
+    assert " --push-share 0.5 --push-every 30" in command_flags(progress)
+    assert "pushes of the pelvis every 30 control steps" in _data_line(progress)
+    progress["train"]["push_every"] = 0
+    assert "--push-every" not in command_flags(progress)
+    assert "one push of the pelvis" in _data_line(progress)
 
 
 def test_a_pushed_window_rolls_out_differently(library):

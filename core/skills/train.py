@@ -109,6 +109,11 @@ class TrainConfig:
     # The push comes at a control step uniform in [0, this) of its window, where a box
     # thrown at the window's start would arrive (it flies 9-11 steps).
     push_before: int = 24
+    # Push a pushed window again every this many control steps after its first push, as
+    # the evaluation throws a box every second (30 steps): a tracker trained on one push
+    # per window plateaued at 44-46 of 70 runs with boxes falling (docs/tracker.md,
+    # session 31). 0 = one push per window.
+    push_every: int = 0
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -225,12 +230,21 @@ def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
 
 
 def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
-    """The control step of a window at which its pelvis is pushed: uniform in
+    """The control step of a window at which its pelvis is first pushed: uniform in
     [0, `config.push_before`) with probability `config.push_share`, else -1 (never)."""
     pick_key, step_key = jax.random.split(key)
     pushed = jax.random.uniform(pick_key) < config.push_share
     step = jax.random.randint(step_key, (), 0, config.push_before)
     return jnp.where(pushed, step, -1)
+
+
+def is_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
+    """Whether control step `t` of a window first pushed at `pushed_at` (-1: never) pushes:
+    the first push, then one every `config.push_every` steps (0: the first only)."""
+    if config.push_every <= 0:
+        return t == pushed_at
+    since = t - pushed_at
+    return (pushed_at >= 0) & (since >= 0) & (since % config.push_every == 0)
 
 
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
@@ -276,7 +290,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
                 # A branch, not a select: the windows run one after another (lax.map), so
                 # the push's mass-matrix solve is paid once per window, not every step.
                 state = jax.lax.cond(
-                    t == pushed_at,
+                    is_push(config, pushed_at, t),
                     lambda s: push(sim_config, sys, s, random_impulse(pushes, impulse_key)),
                     lambda s: s, state)
             target = jax.tree.map(lambda x: x[t + 1], targets)
@@ -498,6 +512,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--push-share", type=float, default=TrainConfig.push_share,
                         help="fraction of windows in which the pelvis is pushed once by an "
                              "impulse like a hit of the evaluation's box")
+    parser.add_argument("--push-every", type=int, default=TrainConfig.push_every,
+                        help="push a pushed window again every N control steps (0: once)")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
                         help="contact-solver iterations per physics step (cost of gradients)")
@@ -533,7 +549,8 @@ def main(argv: list[str] | None = None) -> None:
                      slow_start_ramp=args.slow_start_ramp,
                      clips=tuple(args.clips), clip_weights=tuple(args.clip_weights),
                      pin_feet=args.pin_feet, plans=args.plans,
-                     plan_share=args.plan_share, push_share=args.push_share)
+                     plan_share=args.plan_share, push_share=args.push_share,
+                     push_every=args.push_every)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
