@@ -55,6 +55,7 @@ from core.eval.benchmark_tasks import WAYPOINT_TEXT, waypoint_targets
 from core.planner.planner import Planner
 from core.rotations import heading_angle, yaw_quat
 from core.sim.assist import AssistConfig
+from core.sim.perturbation import has_landed
 from core.sim.simulator import humanoid_q
 from core.skills.checkpoint import load_tracker
 from core.skills.evaluate import make_rollout
@@ -267,17 +268,21 @@ def test_background_planning_joins_at_the_elapsed_frame(actor: Actor):
 
 
 def test_the_box_is_simulated_from_a_push_until_it_has_landed(actor: Actor):
-    """Characters are simulated without the box (a cheaper step) except after a push."""
+    """Characters are simulated without the box (a cheaper step) except after a push, until
+    the box lands or `push_frames` have passed."""
     session = Session(actor, seed=9)
     session.step()
     assert not actor.has_box(session.state) and session.step().box is None
     session.push()
-    frames = [session.step() for _ in range(FAST.push_frames)]
-    assert all(f.box is not None for f in frames[:-1])
+    frames = [session.step()]
+    while actor.has_box(session.state):
+        frames.append(session.step())
+    assert 11 <= len(frames) <= FAST.push_frames
     start, end = frames[0].box[0], frames[10].box[0]
     assert np.linalg.norm(end - start) > 1.0  # thrown at ~5 m/s: > 1 m in 1/3 s
-    # The last frame hands the humanoid back to the box-free system, exactly as it is.
-    assert not actor.has_box(session.state)
+    # The last box frame shows it landed, unless the frames ran out first.
+    assert len(frames) == FAST.push_frames or bool(has_landed(frames[-1].box[0]))
+    # That frame hands the humanoid back to the box-free system, exactly as it is.
     np.testing.assert_allclose(np.asarray(session.state.q), frames[-1].q, atol=1e-6)
     assert session.step().box is None
 

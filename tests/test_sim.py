@@ -15,8 +15,11 @@ from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import (
     PerturbationConfig,
     PushConfig,
+    has_landed,
     is_throw_step,
     launch,
+    park,
+    park_if_landed,
     push,
     random_impulse,
     throw,
@@ -115,6 +118,51 @@ def test_a_thrown_box_hits_and_pushes_the_character():
         lambda x, _: (control_step(config, sys, x, targets), x.qd[0:3]), s, None, length=20))
     _, root_vel = run(state)
     assert np.abs(np.asarray(root_vel)[:, :2]).max() > 0.1  # the pelvis got pushed
+
+
+def test_the_parked_box_leaves_the_humanoid_as_without_it():
+    """The box waits in the air, out of every contact: the humanoid then moves as in the
+    system without a box. Resting on the floor 70 m away it would not (Brax solves all
+    contacts together in a few iterations): that is why a landed box is parked again."""
+    config = SimConfig(substeps=8, solver_iterations=8)
+    with_box = replace(config, projectile=True)
+    shoulder = SKELETON.q_slices[SKELETON.index("right_upper_arm")].start - 7
+    targets = jnp.zeros(SKELETON.act_size).at[shoulder].set(-1.2)  # swing the right arm out
+
+    def humanoid_q(cfg: SimConfig, state) -> np.ndarray:  # (30, 35) over 1 s
+        sys = load_system(cfg)
+        run = jax.jit(lambda s: jax.lax.scan(
+            lambda x, _: (control_step(cfg, sys, x, targets), x.q[:SKELETON.q_size]), s, None,
+            length=30)[1])
+        return np.asarray(run(state))
+
+    alone = humanoid_q(config, standing_state(config, load_system(config)))
+    box_sys = load_system(with_box)
+    parked = standing_state(with_box, box_sys)
+    assert float(parked.q[SKELETON.q_size + 2]) > 100.0  # high in the air
+    np.testing.assert_allclose(humanoid_q(with_box, parked), alone, atol=1e-5)
+    on_floor = init(with_box, box_sys, parked.q.at[SKELETON.q_size + 2].set(0.1), parked.qd)
+    assert np.abs(humanoid_q(with_box, on_floor) - alone).max() > 1e-3
+
+
+def test_a_landed_box_is_parked_and_one_in_flight_is_not():
+    config = SimConfig(substeps=8, projectile=True)
+    sys = load_system(config)
+    state = launch(config, sys, standing_state(config, sys), PerturbationConfig(),
+                   jax.random.PRNGKey(0))
+    box = slice(SKELETON.q_size, None)
+    assert not bool(has_landed(state.q[box][:3]))
+    np.testing.assert_array_equal(np.asarray(park_if_landed(config, sys, state).q),
+                                  np.asarray(state.q))
+    landed = init(config, sys, state.q.at[SKELETON.q_size + 2].set(0.1),
+                  state.qd.at[SKELETON.qd_size:].set(0.3))
+    assert bool(has_landed(landed.q[box][:3]))
+    again = park_if_landed(config, sys, landed)
+    np.testing.assert_array_equal(np.asarray(again.q), np.asarray(park(config, sys, landed).q))
+    assert float(again.q[SKELETON.q_size + 2]) > 100.0
+    np.testing.assert_array_equal(np.asarray(again.qd[SKELETON.qd_size:]), 0.0)
+    np.testing.assert_array_equal(np.asarray(again.q[:SKELETON.q_size]),
+                                  np.asarray(landed.q[:SKELETON.q_size]))
 
 
 def test_a_push_moves_the_centre_of_mass_by_impulse_over_mass():

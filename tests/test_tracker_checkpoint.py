@@ -1,9 +1,9 @@
 """The committed trackers: the server's (checkpoints/locomotion_pushed since session 31) is
 to keep the simulated character on the walk clip for 2 s (mean body-position error under
 8 cm, no fall; not yet: no fall, but 0.17 m), follows the walk, a captured left turn and
-the second right turn for 10 s, and stays up under thrown boxes in at least 2 of 5 runs
-(the tracker it was trained from, benched, in 1); the walk specialist keeps it on the walk
-with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
+the second right turn for 10 s, and stays up under thrown boxes 6.5 s on average over 5
+runs (the tracker it was trained from, benched, 5.2 s); the walk specialist keeps it on the
+walk with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
 tracker tuned on the clips as captured on a captured turn, and the server's tracker before
 session 31 on the walk."""
 
@@ -22,7 +22,7 @@ from core.data.motion import Motion
 from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
-from core.skills.evaluate import ClipEvaluator, make_rollout, reference
+from core.skills.evaluate import ClipEvaluator, make_rollout, reference, time_up
 
 FRAMES = 61  # 2 s at 30 fps after the first frame
 
@@ -105,12 +105,13 @@ def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
 def test_pushed_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                    library: MotionLibrary):
     """With the evaluation's boxes thrown every second, checkpoints/locomotion_pushed stays
-    up the whole 10 s of walker_forward in at least 2 of bench.tracker's first 5 runs
-    (seeds 1000-1004; measured 3, and 6 of all 10), where locomotion_continued stays up in
-    1 of those 5 (1 of 10; bench.tracker, session 30). One tracker only: each compiles its
-    perturbed rollout anew, and two cost 140 s."""
+    up on walker_forward 6.5 s on average over bench.tracker's first 5 runs (seeds
+    1000-1004; measured 7.61 s, 2 of the 5 up the whole 10 s), where locomotion_continued
+    stays up 5.17 s (1 of 5; bench.tracker, session 31, the landed box parked). One
+    tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / "locomotion_pushed"),
                               PerturbationConfig())
     runs = [evaluator.run(library, "walker_forward", seed=1000 + k) for k in range(5)]
     assert all(np.isfinite(r["mean_error_m"]) for r in runs)
-    assert sum(not r["fell"] for r in runs) >= 2, [r["first_fall_s"] for r in runs]
+    up = [time_up(r) for r in runs]  # [s]
+    assert np.mean(up) > 6.5, up

@@ -63,6 +63,7 @@ from core.actor.targets import (
 )
 from core.rotations import heading_angle
 from core.sim.falls import body_error, has_fallen
+from core.sim.perturbation import has_landed
 from core.sim.simulator import humanoid_q, link_frames
 from core.skills.tracker import TrackTarget
 
@@ -272,7 +273,9 @@ class Session:
         box = self.actor.box_pose(self.state)
         if box is not None:
             self._box_frames -= 1
-            if self._box_frames <= 0:  # the box has landed: simulate without it again
+            # Landed, or out of time: simulate without it again (a box lying on the floor
+            # changes the humanoid's contact forces, core.sim.perturbation.park).
+            if self._box_frames <= 0 or bool(has_landed(box[0])):
                 self.state = self.actor.settle(self.state)
         return self._frame(box, simulated=True)
 

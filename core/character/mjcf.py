@@ -116,7 +116,7 @@ def contact_solref(timestep: float) -> tuple[float, float]:
 def _projectile_xml() -> list[str]:
     h = PROJECTILE_HALF_SIZE
     return [
-        '    <body name="projectile" pos="50 50 0.1">',
+        '    <body name="projectile" pos="50 50 1000">',  # parked (simulator.PARKED_PROJECTILE_Q)
         '      <freejoint name="projectile"/>',
         f'      <geom name="projectile" type="box" size="{h:g} {h:g} {h:g}" '
         f'mass="{PROJECTILE_MASS:g}" contype="{PROJECTILE_CONTYPE}" '

@@ -4,6 +4,9 @@ Each throw starts 2 m from the pelvis (horizontally, in a random direction) at a
 of 0 to 1 m above it, and flies at 5 m/s on a ballistic arc that passes through the pelvis
 (the launch velocity compensates for gravity over the flight time). The box is a real body of
 the simulation (`SimConfig(projectile=True)`) and collides with the humanoid and the floor.
+Once it has landed it is parked in the air again until the next throw (`park_if_landed`): a
+box lying on the floor, however far off, changes the humanoid's contact forces through the
+shared contact solve.
 
 `push` is the box's hit without the box, for training: an instantaneous impulse on the
 pelvis. With the box in its simulation, training took four times as long per iteration
@@ -20,9 +23,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from core.character.mjcf import PROJECTILE_HALF_SIZE
 from core.character.skeleton import SKELETON
 from core.sim.assist import pelvis_generalized_force
-from core.sim.simulator import SimConfig, init
+from core.sim.simulator import PARKED_PROJECTILE_Q, SimConfig, init
+
+# The box has landed when its centre is this low [m]: resting on a face it is at the half
+# size, on an edge at 1.41 times it; in flight it is at the pelvis's height or above it, and
+# lying on a foot it is higher.
+LANDED_HEIGHT_M = 1.5 * PROJECTILE_HALF_SIZE
 
 GRAVITY = 9.81  # [m/s^2]
 
@@ -61,6 +70,28 @@ def launch(sim: SimConfig, sys: Any, state: Any, config: PerturbationConfig,
     q = state.q.at[SKELETON.q_size:].set(box_q)
     qd = state.qd.at[SKELETON.qd_size:].set(box_qd)
     return init(sim, sys, q, qd)
+
+
+def has_landed(box_position: jax.Array) -> jax.Array:
+    """Whether a box at world position (..., 3) [m] lies on the floor."""
+    return box_position[..., 2] < LANDED_HEIGHT_M
+
+
+def park(sim: SimConfig, sys: Any, state: Any) -> Any:
+    """The state with the box taken back to where it waits, at rest, high in the air
+    (everything else kept): once it has landed it would sit on the floor, whose contacts
+    change the humanoid's through the shared contact solve (simulator.PARKED_PROJECTILE_Q)."""
+    if not sim.projectile:
+        raise ValueError("parking the box needs SimConfig(projectile=True)")
+    q = state.q.at[SKELETON.q_size:].set(jnp.asarray(PARKED_PROJECTILE_Q, state.q.dtype))
+    return init(sim, sys, q, state.qd.at[SKELETON.qd_size:].set(0.0))
+
+
+def park_if_landed(sim: SimConfig, sys: Any, state: Any) -> Any:
+    """`park` once the box has landed, else the state as it is (a branch, so the re-init is
+    paid only on the step it happens)."""
+    landed = has_landed(state.q[SKELETON.q_size:SKELETON.q_size + 3])
+    return jax.lax.cond(landed, lambda s: park(sim, sys, s), lambda s: s, state)
 
 
 def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float) -> jax.Array:

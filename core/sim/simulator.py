@@ -153,7 +153,7 @@ def link_velocities(state: Any) -> tuple[jax.Array, jax.Array]:
 
 def humanoid_state(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> Any:
     """Pipeline state of the humanoid at q (35,), qd (34,), with the box (if the config
-    has one) parked far away at rest."""
+    has one) parked far away in the air, at rest."""
     if config.projectile:
         q = jnp.concatenate([q, jnp.asarray(PARKED_PROJECTILE_Q, q.dtype)])
         qd = jnp.concatenate([qd, jnp.zeros(6, qd.dtype)])
@@ -161,12 +161,16 @@ def humanoid_state(config: SimConfig, sys: Any, q: jax.Array, qd: jax.Array) -> 
 
 
 def standing_state(config: SimConfig, sys: Any) -> Any:
-    """At rest, all angles zero, soles on the floor (the box, if any, parked far away)."""
+    """At rest, all angles zero, soles on the floor (the box, if any, parked in the air)."""
     from core.character.mjcf import STANDING_ROOT_HEIGHT
 
     q = jnp.zeros(SKELETON.q_size).at[2].set(STANDING_ROOT_HEIGHT).at[3].set(1.0)
     return humanoid_state(config, sys, q, jnp.zeros(SKELETON.qd_size))
 
 
-# Where the box waits between throws: far off and on the floor, so it never interferes.
-PARKED_PROJECTILE_Q = (50.0, 50.0, 0.1, 1.0, 0.0, 0.0, 0.0)
+# Where the box waits between throws: far off and high in the air, out of every contact. Not
+# on the floor: Brax's contact solver is one projected-gradient solve over all contacts with
+# a few iterations and a shared line search, so a box resting on the floor 70 m away changes
+# the humanoid's contact forces, and a tracker up 10 s without it fell at 2.4 s
+# (docs/physics.md, session 31). From 1000 m it falls for 14 s before it could land.
+PARKED_PROJECTILE_Q = (50.0, 50.0, 1000.0, 1.0, 0.0, 0.0, 0.0)

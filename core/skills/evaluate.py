@@ -20,7 +20,7 @@ from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, is_throw_step, launch
+from core.sim.perturbation import PerturbationConfig, is_throw_step, launch, park_if_landed
 from core.sim.simulator import control_step, humanoid_state, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
 from core.skills.observation import LinkState
@@ -56,6 +56,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
                     is_throw_step(perturbation, t, sim_config.control_hz),
                     lambda s: launch(sim_config, sys, s, perturbation, throw_key),
                     lambda s: s, state)
+                state = park_if_landed(sim_config, sys, state)
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
                              state, target, None, assist)
