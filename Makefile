@@ -7,7 +7,7 @@ INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
-	train-locomotion-pushed \
+	train-locomotion-pushed train-locomotion-push-every \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -97,6 +97,13 @@ train-locomotion-pushed: $(INSTALLED)
 		--iterations 3000 --warmup 20 --solver-iterations 8 \
 		--init-from checkpoints/locomotion_continued --run-dir runs/locomotion_pushed \
 		--export checkpoints/locomotion_pushed
+
+train-locomotion-push-every: $(INSTALLED)
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 \
+		--iterations 3550 --warmup 20 --solver-iterations 8 \
+		--init-from checkpoints/locomotion_pushed --run-dir runs/locomotion_push_every \
+		--export checkpoints/locomotion_push_every
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

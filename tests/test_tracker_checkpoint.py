@@ -4,8 +4,8 @@ to keep the simulated character on the walk clip for 2 s (mean body-position err
 the second right turn for 10 s, and stays up under thrown boxes 6.5 s on average over 5
 runs (the tracker it was trained from, benched, 5.2 s); the walk specialist keeps it on the
 walk with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
-tracker tuned on the clips as captured on a captured turn, and the server's tracker before
-session 31 on the walk."""
+tracker tuned on the clips as captured on a captured turn, the server's tracker before
+session 31 on the walk, and the one trained with pushes every second on the walk, closer."""
 
 from __future__ import annotations
 
@@ -115,3 +115,12 @@ def test_pushed_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
     assert all(np.isfinite(r["mean_error_m"]) for r in runs)
     up = [time_up(r) for r in runs]  # [s]
     assert np.mean(up) > 6.5, up
+
+
+def test_tracker_pushed_every_second_follows_the_walk_closer(checkpoints: Path,
+                                                            library: MotionLibrary):
+    """checkpoints/locomotion_push_every (session 31: the server's tracker trained 550
+    iterations more with its pushed windows pushed again every 30 control steps) keeps the
+    character up for 10 s of the walk as captured from its first frame, closer than the
+    server's tracker (bench.tracker measured 0.105 m; locomotion_pushed 0.208 m)."""
+    assert_walks(checkpoints / "locomotion_push_every", library, 301, 0.15)
