@@ -13,6 +13,7 @@ from core.character.skeleton import SKELETON
 from core.rotations import quat_rotate
 from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import (
+    BOX_HIT_LINKS,
     PerturbationConfig,
     PushConfig,
     has_landed,
@@ -22,6 +23,7 @@ from core.sim.perturbation import (
     park_if_landed,
     push,
     random_impulse,
+    random_link,
     throw,
 )
 from core.sim.simulator import (
@@ -165,9 +167,11 @@ def test_a_landed_box_is_parked_and_one_in_flight_is_not():
                                   np.asarray(landed.q[:SKELETON.q_size]))
 
 
-def test_a_push_moves_the_centre_of_mass_by_impulse_over_mass():
+@pytest.mark.parametrize("link", ["pelvis", "right_forearm"])
+def test_a_push_moves_the_centre_of_mass_by_impulse_over_mass(link: str):
     """In the air (no contact), the pushed body's centre of mass drifts from the unpushed
-    one's at p / M, whatever the joints do; the impulses look like the box's hits."""
+    one's at p / M, whatever the joints do and wherever the push lands; the impulses look
+    like the box's hits."""
     config = SimConfig(substeps=8)
     sys = load_system(config)
     standing = standing_state(config, sys)
@@ -184,9 +188,27 @@ def test_a_push_moves_the_centre_of_mass_by_impulse_over_mass():
     assert 8.0 <= float(jnp.linalg.norm(impulse)) <= 13.0
     assert float(impulse[2]) == pytest.approx(-0.3 * horizontal, rel=1e-5)
     step = jax.jit(lambda s: control_step(config, sys, s, jnp.zeros(SKELETON.act_size)))
-    drift = centre(step(push(config, sys, aloft, impulse))) - centre(step(aloft))
+    pushed = push(config, sys, aloft, impulse, SKELETON.names.index(link))
+    drift = centre(step(pushed)) - centre(step(aloft))
     np.testing.assert_allclose(np.asarray(drift) * config.control_hz,
-                               np.asarray(impulse) / float(jnp.sum(mass)), rtol=0.03, atol=4e-3)
+                               np.asarray(impulse) / float(jnp.sum(mass)), rtol=0.03, atol=0.01)
+    # The hit link's origin takes the impulse at once; the rest of the body follows
+    # through the joints (a forearm hit barely moves the pelvis at first).
+    speed = np.linalg.norm(np.asarray(pushed.xd.vel[:n]), axis=1)  # [m/s]
+    assert speed[SKELETON.names.index(link)] > 0.5
+    if link != "pelvis":
+        assert speed[0] < 0.2 * speed[SKELETON.names.index(link)]
+
+
+def test_pushed_links_are_drawn_as_often_as_the_boxes_hit_them():
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    drawn = np.asarray(jax.vmap(lambda k: random_link(PushConfig(links=BOX_HIT_LINKS), k))(keys))
+    names = [name for name, _ in BOX_HIT_LINKS]
+    weights = np.array([weight for _, weight in BOX_HIT_LINKS])
+    counts = np.bincount(drawn, minlength=SKELETON.num_links)
+    counts = counts[[SKELETON.names.index(name) for name in names]]
+    np.testing.assert_allclose(counts / len(keys), weights / weights.sum(), atol=0.02)
+    assert set(np.asarray(jax.vmap(lambda k: random_link(PushConfig(), k))(keys[:50]))) == {0}
 
 
 def test_throws_happen_once_a_second():

@@ -307,7 +307,7 @@ def test_pushes_get_their_share_of_windows_early_enough_to_recover():
 def test_a_window_is_pushed_again_every_push_every_steps():
     """With `push_every` a pushed window is pushed at its first step and every push_every
     steps after, like the evaluation's box each second; unpushed windows never; without
-    it, once. Its card says so."""
+    it, once. Its card says so, and where the pushes land."""
     steps = jnp.arange(48)
 
     def pushes(config: TrainConfig, first: int) -> list[int]:
@@ -326,6 +326,9 @@ def test_a_window_is_pushed_again_every_push_every_steps():
     progress["train"]["push_every"] = 0
     assert "--push-every" not in command_flags(progress)
     assert "one push of the pelvis" in _data_line(progress)
+    progress["train"]["push_at"] = "box_hits"
+    assert " --push-at box_hits" in command_flags(progress)
+    assert "one push of a link drawn as often as the boxes hit it" in _data_line(progress)
 
 
 def test_a_pushed_window_rolls_out_differently(library):

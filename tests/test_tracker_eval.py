@@ -72,6 +72,31 @@ def test_perturbed_summary_counts_falls_and_time_up():
     assert summary["mean_time_up_s"] == pytest.approx(13.0 / 3)
 
 
+def test_a_box_hit_is_the_first_velocity_jump_near_a_link_after_each_throw():
+    """bench.box_hits: one hit per throw, on the link nearest the box; a jump far from the
+    body or on the floor is not a hit, nor a second jump in the same second."""
+    from bench.box_hits import first_hits
+
+    steps, period = 60, 30
+    pos = np.zeros((steps, 13, 3))
+    pos[:, :, 2] = 0.9  # every link origin at the pelvis's height, at x = 0 ...
+    pos[:, 4, 0] = 0.3  # ... but the right forearm, 0.3 m ahead
+    box = np.tile([3.0, 0.0, 1.0], (steps, 1))
+    velocity = np.zeros((steps, 3))
+    velocity[5:] = [-5.0, 0.0, 0.0]  # thrown at step 5: a jump 3 m away, not a hit
+    box[10] = [0.5, 0.0, 1.0]
+    velocity[10:] = [1.0, 0.0, 0.0]  # bounces off near the forearm: the hit
+    box[12] = [0.6, 0.0, 1.0]
+    velocity[12:] = [2.0, 0.0, 0.0]  # a second jump in the same second: not counted
+    box[40] = [0.0, 0.0, 0.1]
+    velocity[40:] = [0.0, 0.0, 0.0]  # lands on the floor under the pelvis: not a hit
+    hits = first_hits(pos, box, velocity, period)
+    assert [(t, link) for t, link, _, _ in hits] == [(10, 4)]
+    _, _, impulse, height = hits[0]
+    assert impulse == pytest.approx(2.0 * 6.0)  # the 2 kg box's change of momentum [N s]
+    assert height == pytest.approx(0.1)
+
+
 def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
         library: MotionLibrary, checkpoints: Path):
     from bench.slow_starts import phase_starts, slowed_references, track_slowed

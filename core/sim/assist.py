@@ -99,16 +99,17 @@ def body_inertia(sys: Any, state: Any, links: int) -> tuple[jax.Array, jax.Array
     return jnp.sum(mass), own + parallel
 
 
-def pelvis_generalized_force(sys: Any, q: jax.Array, qd: jax.Array, force: jax.Array,
-                             torque: jax.Array) -> jax.Array:
-    """(nv,) generalized force of a world-frame force at the pelvis origin and a torque:
-    J^T [f; tau], taken as the gradient of the power f . v + tau . w with respect to the
-    joint velocities (v, w linear in qd), so no free-joint convention needs hand-coding."""
+def link_generalized_force(sys: Any, q: jax.Array, qd: jax.Array, force: jax.Array,
+                           torque: jax.Array, link: int | jax.Array = 0) -> jax.Array:
+    """(nv,) generalized force of a world-frame force at the origin of `link` (index into
+    the skeleton's links, 0 = pelvis; may be traced) and a torque on it: J^T [f; tau], taken
+    as the gradient of the power f . v + tau . w with respect to the joint velocities (v, w
+    linear in qd), so no free-joint convention needs hand-coding."""
     from brax import kinematics
 
     def power(velocities: jax.Array) -> jax.Array:
         _, xd = kinematics.forward(sys, q, velocities)
-        return jnp.dot(force, xd.vel[0]) + jnp.dot(torque, xd.ang[0])
+        return jnp.dot(force, xd.vel[link]) + jnp.dot(torque, xd.ang[link])
 
     return jax.grad(power)(qd)
 

@@ -8,11 +8,12 @@ Once it has landed it is parked in the air again until the next throw (`park_if_
 box lying on the floor, however far off, changes the humanoid's contact forces through the
 shared contact solve.
 
-`push` is the box's hit without the box, for training: an instantaneous impulse on the
-pelvis. With the box in its simulation, training took four times as long per iteration
-(24.5 s against 6.6 s with pushes, docs/tracker.md): the contacts it adds to every solve.
-A hit of the box on a standing character is 7.8-13.1 N s, mostly horizontal and a little
-downward (`PushConfig`).
+`push` is the box's hit without the box, for training: an instantaneous impulse at the origin
+of one link (the pelvis, or a link drawn as often as the boxes hit it, `BOX_HIT_LINKS`). With
+the box in its simulation, training took four times as long per iteration (24.5 s against
+6.6 s with pushes, docs/tracker.md): the contacts it adds to every solve. A hit of the box
+on a standing character is 7.8-13.1 N s, mostly horizontal and a little downward
+(`PushConfig`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 
 from core.character.mjcf import PROJECTILE_HALF_SIZE
 from core.character.skeleton import SKELETON
-from core.sim.assist import pelvis_generalized_force
+from core.sim.assist import link_generalized_force
 from core.sim.simulator import PARKED_PROJECTILE_Q, SimConfig, init
 
 # The box has landed when its centre is this low [m]: resting on a face it is at the half
@@ -101,6 +102,20 @@ def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float
     return (step > 0) & (step % period == 0)
 
 
+# Where the evaluation's boxes hit a walking character: the link whose origin is nearest the
+# box's centre when its velocity jumps, over the first hit of 212 throws (4 locomotion clips,
+# 10 seeds each, tracker locomotion_push_every; a one-off script, docs/tracker.md session
+# 32), both sides pooled and halved. The pelvis origin is seldom nearest: a box at its
+# height is nearer a hip (the thigh's origin).
+BOX_HIT_LINKS: tuple[tuple[str, float], ...] = (
+    ("pelvis", 4.0), ("chest", 20.0), ("head", 2.0),
+    ("right_upper_arm", 10.5), ("right_forearm", 37.0),
+    ("left_upper_arm", 10.5), ("left_forearm", 37.0),
+    ("right_thigh", 19.0), ("right_shin", 21.0), ("right_foot", 5.5),
+    ("left_thigh", 19.0), ("left_shin", 21.0), ("left_foot", 5.5),
+)
+
+
 @dataclass(frozen=True)
 class PushConfig:
     """Impulses like the box's hits (measured on a standing character, docs/tracker.md)."""
@@ -109,6 +124,9 @@ class PushConfig:
     max_impulse: float = 13.0  # [N s]
     # Downward component per unit of horizontal one: the box arrives on a falling arc.
     downward: float = 0.3
+    # (link name, weight) pairs the pushed link is drawn from; the default is the pelvis
+    # alone (what every run with pushes before session 32 used).
+    links: tuple[tuple[str, float], ...] = (("pelvis", 1.0),)
 
 
 def random_impulse(config: PushConfig, key: jax.Array) -> jax.Array:
@@ -120,11 +138,20 @@ def random_impulse(config: PushConfig, key: jax.Array) -> jax.Array:
     return size * direction / jnp.linalg.norm(direction)
 
 
-def push(sim: SimConfig, sys: Any, state: Any, impulse: jax.Array) -> Any:
-    """The state just after an impulse (3,) [N s] at the pelvis origin, world frame:
-    qd + M(q)^-1 J^T p (generalized pipeline, whose state carries M^-1). Contacts answer it
-    from the next physics step on."""
+def random_link(config: PushConfig, key: jax.Array) -> jax.Array:
+    """() int32: the index of the link to push (into `SKELETON.names`), drawn from
+    `config.links` by weight."""
+    indices = jnp.array([SKELETON.names.index(name) for name, _ in config.links])
+    weights = jnp.array([weight for _, weight in config.links])
+    return indices[jax.random.categorical(key, jnp.log(weights))]
+
+
+def push(sim: SimConfig, sys: Any, state: Any, impulse: jax.Array,
+         link: int | jax.Array = 0) -> Any:
+    """The state just after an impulse (3,) [N s] at the origin of `link` (0 = pelvis),
+    world frame: qd + M(q)^-1 J^T p (generalized pipeline, whose state carries M^-1).
+    Contacts answer it from the next physics step on."""
     if sim.pipeline != "generalized":
         raise ValueError("push needs the generalized pipeline's mass matrix")
-    kick = pelvis_generalized_force(sys, state.q, state.qd, impulse, jnp.zeros(3))
+    kick = link_generalized_force(sys, state.q, state.qd, impulse, jnp.zeros(3), link)
     return init(sim, sys, state.q, state.qd + state.mass_mx_inv @ kick)

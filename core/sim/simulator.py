@@ -24,7 +24,7 @@ from core.sim.assist import (
     assist_wrench,
     assisted_physics_step,
     body_inertia,
-    pelvis_generalized_force,
+    link_generalized_force,
 )
 
 PIPELINES = ("generalized", "positional", "spring", "mjx")
@@ -114,7 +114,7 @@ def control_step(config: SimConfig, sys: Any, state: Any, targets: jax.Array,
         sim = RootState(state.x.pos[0], state.x.rot[0], state.xd.vel[0], state.xd.ang[0])
         mass, inertia = body_inertia(sys, state, SKELETON.num_links)
         force, torque = assist_wrench(assist, sim, reference_root, mass, inertia)
-        external = pelvis_generalized_force(sys, state.q, state.qd, force, torque)
+        external = link_generalized_force(sys, state.q, state.qd, force, torque)
 
         def physics_step(s, _):
             return assisted_physics_step(sys, s, actuation(s), external), None

@@ -94,7 +94,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "slow_start_share": "--slow-start-share",
                "slow_start_ramp": "--slow-start-ramp",
                "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share",
-               "push_share": "--push-share", "push_every": "--push-every"}
+               "push_share": "--push-share", "push_every": "--push-every",
+               "push_at": "--push-at"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
@@ -227,8 +228,10 @@ def _data_line(progress: dict) -> str:
                      f"{about.get('episodes', '?')} flags)")
     if train.get("push_share"):
         every = train.get("push_every", 0)
-        pushes = (f"pushes of the pelvis every {every} control steps" if every
-                  else "one push of the pelvis")
+        where = ("a link drawn as often as the boxes hit it"
+                 if train.get("push_at") == "box_hits" else "the pelvis")
+        pushes = (f"pushes of {where} every {every} control steps" if every
+                  else f"one push of {where}")
         parts.append(f"{train['push_share']:.0%} of the windows with {pushes} like a hit of "
                      "the evaluation's box (core.sim.perturbation.push)")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from core.character.skeleton import SKELETON
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
@@ -38,9 +39,11 @@ LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn
 
 
 def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None,
-                 assist: AssistConfig = NO_ASSIST):
+                 assist: AssistConfig = NO_ASSIST, record_box: bool = False):
     """jit-compiled rollout(q0 (35,), qd0 (34,), ref TrackTarget (T+1, ...), key)
-    -> simulated link positions (T, 13, 3), with the optional root assist."""
+    -> simulated link positions (T, 13, 3), with the optional root assist; with
+    `record_box` (boxes thrown) also the box's position (T, 3) [m] and velocity (T, 3)
+    [m/s] after each step."""
     sim_config = replace(tracker.sim_config, projectile=perturbation is not None)
     sys = load_system(sim_config)
 
@@ -60,11 +63,15 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
                              state, target, None, assist)
-            return (state, key), sim_link_state(state).pos
+            pos = sim_link_state(state).pos
+            if record_box:
+                box_q, box_qd = state.q[SKELETON.q_size:], state.qd[SKELETON.qd_size:]
+                return (state, key), (pos, box_q[:3], box_qd[:3])
+            return (state, key), pos
 
         steps = ref.joints.shape[0] - 1
-        _, pos = jax.lax.scan(step, (state, key), jnp.arange(steps))
-        return pos
+        _, out = jax.lax.scan(step, (state, key), jnp.arange(steps))
+        return out
 
     return rollout
 

@@ -34,7 +34,7 @@ from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD, body_error
-from core.sim.perturbation import PushConfig, push, random_impulse
+from core.sim.perturbation import BOX_HIT_LINKS, PushConfig, push, random_impulse, random_link
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
@@ -114,6 +114,10 @@ class TrainConfig:
     # per window plateaued at 44-46 of 70 runs with boxes falling (docs/tracker.md,
     # session 31). 0 = one push per window.
     push_every: int = 0
+    # Where pushes land: "pelvis" (its origin, every run before session 32) or "box_hits"
+    # (a link drawn as often as the evaluation's boxes hit it, core.sim.perturbation
+    # BOX_HIT_LINKS: arms and legs more than the pelvis).
+    push_at: str = "pelvis"
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -252,7 +256,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
     """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
     (after the lead-in, when `config.lead_in` > 0)."""
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
-    pushes = PushConfig()
+    pushes = PushConfig(links=BOX_HIT_LINKS) if config.push_at == "box_hits" else PushConfig()
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
@@ -287,11 +291,15 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             key, z_key = jax.random.split(key)
             if config.push_share > 0.0:
                 key, impulse_key = jax.random.split(key)
+                link = 0
+                if config.push_at != "pelvis":  # pelvis runs draw what they drew before
+                    impulse_key, link_key = jax.random.split(impulse_key)
+                    link = random_link(pushes, link_key)
                 # A branch, not a select: the windows run one after another (lax.map), so
                 # the push's mass-matrix solve is paid once per window, not every step.
                 state = jax.lax.cond(
                     is_push(config, pushed_at, t),
-                    lambda s: push(sim_config, sys, s, random_impulse(pushes, impulse_key)),
+                    lambda s: push(sim_config, sys, s, random_impulse(pushes, impulse_key), link),
                     lambda s: s, state)
             target = jax.tree.map(lambda x: x[t + 1], targets)
             state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
@@ -514,6 +522,8 @@ def main(argv: list[str] | None = None) -> None:
                              "impulse like a hit of the evaluation's box")
     parser.add_argument("--push-every", type=int, default=TrainConfig.push_every,
                         help="push a pushed window again every N control steps (0: once)")
+    parser.add_argument("--push-at", choices=("pelvis", "box_hits"), default=TrainConfig.push_at,
+                        help="where pushes land: the pelvis, or links as often as boxes hit them")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
                         help="contact-solver iterations per physics step (cost of gradients)")
@@ -550,7 +560,7 @@ def main(argv: list[str] | None = None) -> None:
                      clips=tuple(args.clips), clip_weights=tuple(args.clip_weights),
                      pin_feet=args.pin_feet, plans=args.plans,
                      plan_share=args.plan_share, push_share=args.push_share,
-                     push_every=args.push_every)
+                     push_every=args.push_every, push_at=args.push_at)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,

@@ -1,0 +1,118 @@
+"""Where the evaluation's boxes hit the character, and which hits it falls after.
+
+    .venv/bin/python -m bench.box_hits [--tracker DIR] [--clips walk ...] [--runs 10]
+        [--cpu-cores 0] [--json]
+
+Tracks each clip with boxes thrown, as `bench.tracker` does (seeds 1000, 1001, ...), and
+records the box. A hit is the first step after a throw at which the box's velocity jumps by
+more than `JUMP_M_S` while its centre is near the humanoid and off the floor; it is put on
+the link whose origin is nearest the box's centre (a box at the pelvis's height is nearer a
+hip, the thigh's origin, than the pelvis's origin), with the box's change of momentum in
+that step and its height above the pelvis (hits on a fallen character are counted too).
+Prints, per link with both sides pooled, how many hits, how many were followed by a fall
+within `FALL_WINDOW_S`, the median impulse and height; with --json the last line is
+{"hits": [...], "per_link": {...}, "weights": {link: share}} (what
+`core.sim.perturbation.BOX_HIT_LINKS` was set from, docs/tracker.md session 32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from core.character.mjcf import PROJECTILE_MASS
+from core.character.skeleton import SKELETON
+from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
+from core.data.library import load_library
+from core.sim.falls import has_fallen
+from core.sim.perturbation import PerturbationConfig
+from core.skills.checkpoint import DEFAULT_DIR, load_tracker
+from core.skills.evaluate import EVAL_SECONDS, make_rollout, reference
+
+JUMP_M_S = 1.0  # [m/s] the box's change of velocity in one control step that marks a hit
+NEAR_M = 0.45  # [m] the box's centre is this close to some link origin at a hit
+OFF_FLOOR_M = 0.3  # [m] and this high (a bounce on the floor is not a hit)
+FALL_WINDOW_S = 1.5  # [s] a fall this soon after a hit is counted as following it
+BASE_CLIPS = ("walk", "walker_forward", "walker_turn_left0", "walker_turn_right1")
+
+
+def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: int
+               ) -> list[tuple[int, int, float, float]]:
+    """(step, link, impulse [N s], height above the pelvis [m]) of the first hit after each
+    throw, from one rollout's link positions (T, 13, 3), box positions (T, 3) and box
+    velocities (T, 3); throws come every `period` steps."""
+    jump = np.linalg.norm(np.diff(box_vel, axis=0), axis=1)  # jump[t - 1]: into step t
+    hits, seen = [], set()
+    for t in range(1, len(box)):
+        distance = np.linalg.norm(pos[t] - box[t], axis=1)
+        if (t // period in seen or jump[t - 1] <= JUMP_M_S or distance.min() >= NEAR_M
+                or box[t, 2] <= OFF_FLOOR_M):
+            continue
+        seen.add(t // period)
+        hits.append((t, int(np.argmin(distance)), float(PROJECTILE_MASS * jump[t - 1]),
+                     float(box[t, 2] - pos[t, 0, 2])))
+    return hits
+
+
+def side_pooled(link: int) -> str:
+    return SKELETON.names[link].removeprefix("left_").removeprefix("right_")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tracker", type=Path, default=DEFAULT_DIR)
+    parser.add_argument("--clips", nargs="+", default=list(BASE_CLIPS))
+    parser.add_argument("--runs", type=int, default=10, help="runs with boxes per clip")
+    parser.add_argument("--json", action="store_true")
+    add_cpu_cores_option(parser)
+    args = parser.parse_args()
+    pin_to_cores(parse_cores(args.cpu_cores))
+    start = time.perf_counter()
+    tracker = load_tracker(args.tracker)
+    perturbation = PerturbationConfig()
+    rollout = make_rollout(tracker, perturbation, record_box=True)
+    period = round(perturbation.interval_s * tracker.sim_config.control_hz)
+    fall_window = round(FALL_WINDOW_S * tracker.sim_config.control_hz)
+    library = load_library()
+    frames = round(EVAL_SECONDS * tracker.sim_config.control_hz) + 1
+    hits = []
+    for clip, seed in tqdm([(c, 1000 + k) for c in args.clips for k in range(args.runs)],
+                           desc="runs with boxes"):
+        (q, qd, ref), _ = reference(library, clip, frames)
+        pos, box, box_vel = map(np.asarray, rollout(q[0], qd[0], ref, jax.random.PRNGKey(seed)))
+        fallen = np.asarray(has_fallen(pos, np.asarray(ref.links.pos[1:])))
+        fall = int(np.argmax(fallen)) if fallen.any() else None
+        for t, link, impulse, height in first_hits(pos, box, box_vel, period):
+            hits.append({"clip": clip, "seed": seed, "step": t, "link": SKELETON.names[link],
+                         "impulse_n_s": impulse, "height_m": height,
+                         "fall_follows": fall is not None and t <= fall < t + fall_window})
+    groups = defaultdict(list)
+    for hit in hits:
+        groups[side_pooled(SKELETON.names.index(hit["link"]))].append(hit)
+    per_link = {name: {"hits": len(group),
+                       "falls_following": sum(h["fall_follows"] for h in group),
+                       "median_impulse_n_s": float(np.median([h["impulse_n_s"] for h in group])),
+                       "median_height_m": float(np.median([h["height_m"] for h in group]))}
+                for name, group in sorted(groups.items(), key=lambda kv: -len(kv[1]))}
+    print(f"{len(hits)} hits over {len(args.clips) * args.runs} runs "
+          f"({time.perf_counter() - start:.0f} s)")
+    for name, row in per_link.items():
+        print(f"{name:10s} hits {row['hits']:3d}  falls within {FALL_WINDOW_S:g} s "
+              f"{row['falls_following']:3d}  impulse {row['median_impulse_n_s']:.1f} N s  "
+              f"height above the pelvis {row['median_height_m']:+.2f} m")
+    if args.json:
+        weights = {name: len(group) / len(hits) for name, group in groups.items()}
+        print(json.dumps({"hits": hits, "per_link": per_link, "weights": weights,
+                          "tracker": str(args.tracker), "clips": args.clips,
+                          "runs": args.runs, "bench_seconds": time.perf_counter() - start}))
+
+
+if __name__ == "__main__":
+    main()
