@@ -7,7 +7,7 @@ INSTALLED := $(VENV)/.installed
 
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
-	train-locomotion-pushed train-locomotion-push-every \
+	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -104,6 +104,20 @@ train-locomotion-push-every: $(INSTALLED)
 		--iterations 3550 --warmup 20 --solver-iterations 8 \
 		--init-from checkpoints/locomotion_pushed --run-dir runs/locomotion_push_every \
 		--export checkpoints/locomotion_push_every
+
+# Two stages from locomotion_push_every: 550 iterations more with its recipe, then 550 with
+# the pushes landing where the boxes hit (checkpoints/locomotion_box_hits/card.md).
+train-locomotion-box-hits: $(INSTALLED)
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 \
+		--iterations 4100 --warmup 20 --solver-iterations 8 \
+		--init-from checkpoints/locomotion_push_every --run-dir runs/locomotion_push_every_4100 \
+		--export runs/locomotion_push_every_4100/export
+	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 --push-at box_hits \
+		--iterations 4650 --warmup 20 --solver-iterations 8 \
+		--init-from runs/locomotion_push_every_4100/export --run-dir runs/locomotion_box_hits \
+		--export checkpoints/locomotion_box_hits
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

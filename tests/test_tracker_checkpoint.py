@@ -1,8 +1,9 @@
-"""The committed trackers: the server's (checkpoints/locomotion_pushed since session 31) is
+"""The committed trackers: the server's (checkpoints/locomotion_box_hits since session 32) is
 to keep the simulated character on the walk clip for 2 s (mean body-position error under
-8 cm, no fall; not yet: no fall, but 0.17 m), follows the walk, a captured left turn and
-the second right turn for 10 s, and stays up under thrown boxes 6.5 s on average over 5
-runs (the tracker it was trained from, benched, 5.2 s); the walk specialist keeps it on the
+8 cm, no fall; not yet: no fall, but 0.15 m) and follows the walk and a captured left turn
+for 10 s; the one before it follows the second right turn for 10 s and stays up under
+thrown boxes 6.5 s on average over 5 runs (the tracker it was trained from, benched,
+5.2 s); the walk specialist keeps it on the
 walk with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
 tracker tuned on the clips as captured on a captured turn, the server's tracker before
 session 31 on the walk, and the one trained with pushes every second on the walk, closer."""
@@ -43,7 +44,7 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 
 @pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
-                   "it walks the 2 s without a fall at 0.17 m mean error; strict, so this "
+                   "it walks the 2 s without a fall at 0.15 m mean error; strict, so this "
                    "fails once it passes")
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
@@ -85,7 +86,8 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
     from their first frames, where every tracker before session 24 fell within 5 s
-    (bench.tracker, session 30: walk 0.199 / 0.208 m, walker_turn_left1 - / 0.136 m)."""
+    (bench.tracker, sessions 30 and 32: walk 0.199 / 0.183 m, walker_turn_left1 - /
+    0.145 m)."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
@@ -95,7 +97,7 @@ def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
         checkpoints: Path, library: MotionLibrary):
     """checkpoints/locomotion_pushed (session 30: locomotion_continued trained 950
     iterations more with half the windows pushed and walker_turn_right1 weighted 3x; the
-    server's since session 31) keeps the character up for 10 s of walker_turn_right1 as
+    server's in session 31) keeps the character up for 10 s of walker_turn_right1 as
     captured from its first frame, the turn that training with pushes lost before
     (bench.tracker measured 0.052 m; locomotion_continued 0.107 m)."""
     assert_walks(checkpoints / "locomotion_pushed", library, 301, 0.08, None,
