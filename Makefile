@@ -90,34 +90,28 @@ train-locomotion-continued: $(INSTALLED)
 		--init-from checkpoints/locomotion_captured --run-dir runs/locomotion_continued \
 		--export checkpoints/locomotion_continued
 
-# Session 30: the server's tracker with half the windows pushed, the right turns weighted.
+# Session 30: the server's tracker of then with half the windows pushed, the right turns
+# weighted; sessions 31-32 continue it with every pushed window pushed once a second, then
+# with the pushes landing where the boxes hit (two stages, checkpoints/locomotion_box_hits).
+PUSHED_RECIPE = $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
+	--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --warmup 20 --solver-iterations 8
 train-locomotion-pushed: $(INSTALLED)
-	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 \
-		--iterations 3000 --warmup 20 --solver-iterations 8 \
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --iterations 3000 \
 		--init-from checkpoints/locomotion_continued --run-dir runs/locomotion_pushed \
 		--export checkpoints/locomotion_pushed
 
 train-locomotion-push-every: $(INSTALLED)
-	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 \
-		--iterations 3550 --warmup 20 --solver-iterations 8 \
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --iterations 3550 \
 		--init-from checkpoints/locomotion_pushed --run-dir runs/locomotion_push_every \
 		--export checkpoints/locomotion_push_every
 
-# Two stages from locomotion_push_every: 550 iterations more with its recipe, then 550 with
-# the pushes landing where the boxes hit (checkpoints/locomotion_box_hits/card.md).
 train-locomotion-box-hits: $(INSTALLED)
-	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 \
-		--iterations 4100 --warmup 20 --solver-iterations 8 \
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --iterations 4100 \
 		--init-from checkpoints/locomotion_push_every --run-dir runs/locomotion_push_every_4100 \
 		--export runs/locomotion_push_every_4100/export
-	$(PY) -m core.skills.train $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-		--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --push-every 30 --push-at box_hits \
-		--iterations 4650 --warmup 20 --solver-iterations 8 \
-		--init-from runs/locomotion_push_every_4100/export --run-dir runs/locomotion_box_hits \
-		--export checkpoints/locomotion_box_hits
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --push-at box_hits \
+		--iterations 4650 --init-from runs/locomotion_push_every_4100/export \
+		--run-dir runs/locomotion_box_hits --export checkpoints/locomotion_box_hits
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
