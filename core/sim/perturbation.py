@@ -103,10 +103,10 @@ def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float
 
 
 # Where the evaluation's boxes hit a walking character: the link whose origin is nearest the
-# box's centre when its velocity jumps, over the first hit of 212 throws (4 locomotion clips,
-# 10 seeds each, tracker locomotion_push_every; a one-off script, docs/tracker.md session
-# 32), both sides pooled and halved. The pelvis origin is seldom nearest: a box at its
-# height is nearer a hip (the thigh's origin).
+# box's centre when its velocity jumps, over 212 first hits after a throw (4 locomotion
+# clips, 10 seeds each, tracker locomotion_push_every; `bench.box_hits`, docs/tracker.md
+# session 32), both sides pooled and halved. The pelvis origin is seldom nearest: a box at
+# its height is nearer a hip (the thigh's origin).
 BOX_HIT_LINKS: tuple[tuple[str, float], ...] = (
     ("pelvis", 4.0), ("chest", 20.0), ("head", 2.0),
     ("right_upper_arm", 10.5), ("right_forearm", 37.0),
