@@ -256,7 +256,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
     """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
     (after the lead-in, when `config.lead_in` > 0)."""
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
-    pushes = PushConfig(links=BOX_HIT_LINKS) if config.push_at == "box_hits" else PushConfig()
+    at_box_hits = config.push_at == "box_hits"
+    pushes = PushConfig(links=BOX_HIT_LINKS) if at_box_hits else PushConfig()
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
@@ -291,16 +292,18 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             key, z_key = jax.random.split(key)
             if config.push_share > 0.0:
                 key, impulse_key = jax.random.split(key)
-                link = 0
-                if config.push_at != "pelvis":  # pelvis runs draw what they drew before
-                    impulse_key, link_key = jax.random.split(impulse_key)
-                    link = random_link(pushes, link_key)
+
+                def pushed(s):
+                    impulse_key_, link = impulse_key, 0
+                    if at_box_hits:  # pelvis runs draw what they drew before
+                        impulse_key_, link_key = jax.random.split(impulse_key)
+                        link = random_link(pushes, link_key)
+                    return push(sim_config, sys, s, random_impulse(pushes, impulse_key_), link)
+
                 # A branch, not a select: the windows run one after another (lax.map), so
-                # the push's mass-matrix solve is paid once per window, not every step.
-                state = jax.lax.cond(
-                    is_push(config, pushed_at, t),
-                    lambda s: push(sim_config, sys, s, random_impulse(pushes, impulse_key), link),
-                    lambda s: s, state)
+                # the push's mass-matrix solve (and the link's draw) is paid once per
+                # window, not every step.
+                state = jax.lax.cond(is_push(config, pushed_at, t), pushed, lambda s: s, state)
             target = jax.tree.map(lambda x: x[t + 1], targets)
             state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
             reached = target.links  # the reference frame this step should arrive at
