@@ -8,6 +8,7 @@ INSTALLED := $(VENV)/.installed
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
+	train-locomotion-more-pushes \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -92,26 +93,33 @@ train-locomotion-continued: $(INSTALLED)
 
 # Session 30: the server's tracker of then with half the windows pushed, the right turns
 # weighted; sessions 31-32 continue it with every pushed window pushed once a second, then
-# with the pushes landing where the boxes hit (two stages, checkpoints/locomotion_box_hits).
+# with the pushes landing where the boxes hit (two stages, checkpoints/locomotion_box_hits);
+# session 33 with three quarters of the windows pushed (checkpoints/locomotion_more_pushes).
 PUSHED_RECIPE = $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
-	--clip-weights 1 1 1 1 1 1.5 3 --push-share 0.5 --warmup 20 --solver-iterations 8
+	--clip-weights 1 1 1 1 1 1.5 3 --warmup 20 --solver-iterations 8
 train-locomotion-pushed: $(INSTALLED)
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --iterations 3000 \
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 0.5 --iterations 3000 \
 		--init-from checkpoints/locomotion_continued --run-dir runs/locomotion_pushed \
 		--export checkpoints/locomotion_pushed
 
 train-locomotion-push-every: $(INSTALLED)
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --iterations 3550 \
-		--init-from checkpoints/locomotion_pushed --run-dir runs/locomotion_push_every \
-		--export checkpoints/locomotion_push_every
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 0.5 --push-every 30 \
+		--iterations 3550 --init-from checkpoints/locomotion_pushed \
+		--run-dir runs/locomotion_push_every --export checkpoints/locomotion_push_every
 
 train-locomotion-box-hits: $(INSTALLED)
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --iterations 4100 \
-		--init-from checkpoints/locomotion_push_every --run-dir runs/locomotion_push_every_4100 \
-		--export runs/locomotion_push_every_4100/export
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-every 30 --push-at box_hits \
-		--iterations 4650 --init-from runs/locomotion_push_every_4100/export \
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 0.5 --push-every 30 \
+		--iterations 4100 --init-from checkpoints/locomotion_push_every \
+		--run-dir runs/locomotion_push_every_4100 --export runs/locomotion_push_every_4100/export
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 0.5 --push-every 30 \
+		--push-at box_hits --iterations 4650 --init-from runs/locomotion_push_every_4100/export \
 		--run-dir runs/locomotion_box_hits --export checkpoints/locomotion_box_hits
+
+# The server's tracker since session 33: about 1 h pinned to one core.
+train-locomotion-more-pushes: $(INSTALLED)
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 0.75 --push-every 30 \
+		--push-at box_hits --iterations 5500 --init-from checkpoints/locomotion_box_hits \
+		--run-dir runs/locomotion_more_pushes --export checkpoints/locomotion_more_pushes
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -1,12 +1,12 @@
-"""The committed trackers: the server's (checkpoints/locomotion_box_hits since session 32) is
+"""The committed trackers: the server's (checkpoints/locomotion_more_pushes since session 33) is
 to keep the simulated character on the walk clip for 2 s (mean body-position error under
-8 cm, no fall; not yet: no fall, but 0.15 m) and follows the walk and a captured left turn
-for 10 s; the one before it follows the second right turn for 10 s and stays up under
-thrown boxes 6.5 s on average over 5 runs (the tracker it was trained from, benched,
-5.2 s); the walk specialist keeps it on the
-walk with planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion
-tracker tuned on the clips as captured on a captured turn, the server's tracker before
-session 31 on the walk, and the one trained with pushes every second on the walk, closer."""
+8 cm, no fall; not yet: no fall, but 0.16 m), follows the walk and a captured left turn
+for 10 s, and stays up under thrown boxes 8 s on average over 5 runs on walker_forward
+(locomotion_pushed, benched, 7.6 s); locomotion_pushed follows the second right turn for
+10 s; the walk specialist keeps it on the walk with planted feet for 10 s, the locomotion
+tracker on walker_forward, the locomotion tracker tuned on the clips as captured on a
+captured turn, the server's tracker before session 31 on the walk, and the one trained with
+pushes every second on the walk, closer."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 
 @pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
-                   "it walks the 2 s without a fall at 0.15 m mean error; strict, so this "
+                   "it walks the 2 s without a fall at 0.16 m mean error; strict, so this "
                    "fails once it passes")
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
@@ -86,8 +86,8 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
     from their first frames, where every tracker before session 24 fell within 5 s
-    (bench.tracker, sessions 30 and 32: walk 0.199 / 0.183 m, walker_turn_left1 - /
-    0.145 m)."""
+    (bench.tracker, sessions 30 and 33: walk 0.199 / 0.126 m, walker_turn_left1 - /
+    0.094 m)."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
@@ -104,19 +104,19 @@ def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
                  "walker_turn_right1")
 
 
-def test_pushed_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
-                                                   library: MotionLibrary):
-    """With the evaluation's boxes thrown every second, checkpoints/locomotion_pushed stays
-    up on walker_forward 6.5 s on average over bench.tracker's first 5 runs (seeds
-    1000-1004; measured 7.61 s, 2 of the 5 up the whole 10 s), where locomotion_continued
-    stays up 5.17 s (1 of 5; bench.tracker, session 31, the landed box parked). One
-    tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
-    evaluator = ClipEvaluator(load_tracker(checkpoints / "locomotion_pushed"),
+def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
+                                                    library: MotionLibrary):
+    """With the evaluation's boxes thrown every second, the server's tracker stays up on
+    walker_forward 8 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
+    measured 8.91 s, 4 of the 5 up the whole 10 s), where locomotion_pushed stays up 7.61 s
+    (2 of 5) and locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31 and 33).
+    One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
+    evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())
     runs = [evaluator.run(library, "walker_forward", seed=1000 + k) for k in range(5)]
     assert all(np.isfinite(r["mean_error_m"]) for r in runs)
     up = [time_up(r) for r in runs]  # [s]
-    assert np.mean(up) > 6.5, up
+    assert np.mean(up) > 8.0, up
 
 
 def test_tracker_pushed_every_second_follows_the_walk_closer(checkpoints: Path,
