@@ -1,12 +1,13 @@
-"""The committed trackers: the server's (checkpoints/locomotion_more_pushes since session 33) is
+"""The committed trackers: the server's (checkpoints/locomotion_all_pushed since session 34) is
 to keep the simulated character on the walk clip for 2 s (mean body-position error under
-8 cm, no fall; not yet: no fall, but 0.16 m), follows the walk and a captured left turn
-for 10 s, and stays up under thrown boxes 8 s on average over 5 runs on walker_forward
-(locomotion_pushed, benched, 7.6 s); locomotion_pushed follows the second right turn for
+8 cm, no fall; not yet: no fall, but 0.17 m), follows the walk and a captured left turn
+for 10 s, and stays up under thrown boxes 9 s on average over 5 runs on walker_forward
+(locomotion_more_pushes, benched, 8.9 s); locomotion_pushed follows the second right turn for
 10 s; the walk specialist keeps it on the walk with planted feet for 10 s, the locomotion
 tracker on walker_forward, the locomotion tracker tuned on the clips as captured on a
 captured turn, the server's tracker before session 31 on the walk, and the one trained with
-pushes every second on the walk, closer."""
+pushes every second on the walk, closer; the server's in session 33 follows walker_forward
+closer than the server's of now."""
 
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 
 @pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
-                   "it walks the 2 s without a fall at 0.16 m mean error; strict, so this "
+                   "it walks the 2 s without a fall at 0.17 m mean error; strict, so this "
                    "fails once it passes")
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
@@ -86,8 +87,8 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
     from their first frames, where every tracker before session 24 fell within 5 s
-    (bench.tracker, sessions 30 and 33: walk 0.199 / 0.126 m, walker_turn_left1 - /
-    0.094 m)."""
+    (bench.tracker, sessions 30 and 34: walk 0.199 / 0.177 m, walker_turn_left1 - /
+    0.123 m)."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
@@ -107,16 +108,27 @@ def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
 def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                     library: MotionLibrary):
     """With the evaluation's boxes thrown every second, the server's tracker stays up on
-    walker_forward 8 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
-    measured 8.91 s, 4 of the 5 up the whole 10 s), where locomotion_pushed stays up 7.61 s
-    (2 of 5) and locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31 and 33).
+    walker_forward 9 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
+    measured 10.0 s, all 5 up the whole 10 s), where locomotion_more_pushes stays up 8.91 s
+    (4 of 5), locomotion_pushed 7.61 s (2 of 5) and locomotion_continued 5.17 s (1 of 5;
+    bench.tracker, sessions 31, 33 and 34).
     One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())
     runs = [evaluator.run(library, "walker_forward", seed=1000 + k) for k in range(5)]
     assert all(np.isfinite(r["mean_error_m"]) for r in runs)
     up = [time_up(r) for r in runs]  # [s]
-    assert np.mean(up) > 8.0, up
+    assert np.mean(up) > 9.0, up
+
+
+def test_tracker_with_three_quarters_pushed_follows_walker_forward_closer(
+        checkpoints: Path, library: MotionLibrary):
+    """checkpoints/locomotion_more_pushes (session 33: three quarters of the windows pushed;
+    the server's then) keeps the character up for 10 s of walker_forward as captured from
+    its first frame, closer than the server's tracker trained on from it with every window
+    pushed (bench.tracker measured 0.075 m; locomotion_all_pushed 0.156 m)."""
+    assert_walks(checkpoints / "locomotion_more_pushes", library, 301, 0.11, None,
+                 "walker_forward")
 
 
 def test_tracker_pushed_every_second_follows_the_walk_closer(checkpoints: Path,
