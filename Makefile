@@ -8,7 +8,7 @@ INSTALLED := $(VENV)/.installed
 .PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
-	train-locomotion-more-pushes train-locomotion-all-pushed \
+	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -95,7 +95,8 @@ train-locomotion-continued: $(INSTALLED)
 # weighted; sessions 31-32 continue it with every pushed window pushed once a second, then
 # with the pushes landing where the boxes hit (two stages, checkpoints/locomotion_box_hits);
 # session 33 with three quarters of the windows pushed (checkpoints/locomotion_more_pushes),
-# session 34 with all of them (checkpoints/locomotion_all_pushed).
+# session 34 with all of them (checkpoints/locomotion_all_pushed), session 35 at a lower
+# learning rate (checkpoints/locomotion_lower_lr).
 PUSHED_RECIPE = $(LONG_WINDOWS) --learning-rate 5e-5 --clips $(LOCOMOTION_CLIPS) \
 	--clip-weights 1 1 1 1 1 1.5 3 --warmup 20 --solver-iterations 8
 train-locomotion-pushed: $(INSTALLED)
@@ -122,11 +123,18 @@ train-locomotion-more-pushes: $(INSTALLED)
 		--push-at box_hits --iterations 5500 --init-from checkpoints/locomotion_box_hits \
 		--run-dir runs/locomotion_more_pushes --export checkpoints/locomotion_more_pushes
 
-# The server's tracker since session 34: locomotion_more_pushes with every window pushed.
+# The server's tracker in session 34: locomotion_more_pushes with every window pushed.
 train-locomotion-all-pushed: $(INSTALLED)
 	$(PY) -m core.skills.train $(PUSHED_RECIPE) --push-share 1.0 --push-every 30 \
 		--push-at box_hits --iterations 6500 --init-from checkpoints/locomotion_more_pushes \
 		--run-dir runs/locomotion_all_pushed --export checkpoints/locomotion_all_pushed
+
+# The server's tracker since session 35: locomotion_all_pushed at two fifths the step size.
+train-locomotion-lower-lr: $(INSTALLED)
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
+		--push-every 30 --push-at box_hits --iterations 7500 \
+		--init-from checkpoints/locomotion_all_pushed --run-dir runs/locomotion_lower_lr \
+		--export checkpoints/locomotion_lower_lr
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

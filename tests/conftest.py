@@ -43,7 +43,7 @@ def server_actor():
                if not (d / "params.safetensors").exists()]
     if missing:
         pytest.skip(f"no checkpoint in {', '.join(missing)}: train with `make train-planner` "
-                    "/ `make train-locomotion-all-pushed` or point INSACTOR_PLANNER_DIR / "
+                    "/ `make train-locomotion-lower-lr` or point INSACTOR_PLANNER_DIR / "
                     "INSACTOR_TRACKER_DIR at one")
     configure_jax_cache(settings)
     actor = Actor(Planner.load(settings.planner_dir), load_tracker(settings.tracker_dir),
