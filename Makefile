@@ -130,6 +130,7 @@ train-locomotion-all-pushed: $(INSTALLED)
 		--run-dir runs/locomotion_all_pushed --export checkpoints/locomotion_all_pushed
 
 # The server's tracker since session 35: locomotion_all_pushed at two fifths the step size.
+# Its --learning-rate comes after PUSHED_RECIPE's 5e-5, and argparse keeps the last one.
 train-locomotion-lower-lr: $(INSTALLED)
 	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
 		--push-every 30 --push-at box_hits --iterations 7500 \
