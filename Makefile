@@ -27,10 +27,13 @@ demo: $(INSTALLED)
 browser:
 	command -v chromium >/dev/null || { apt-get update -qq && apt-get install -y -qq chromium; }
 
+# One pytest worker per core this shell may use, each pinned to its own core (tests/conftest.py);
+# idle workers take queued tests from busy ones (test_skills.py's training tests are the longest).
+TEST_WORKERS ?= $(shell nproc)
 test: $(INSTALLED) browser
 	$(PY) -m ruff check .
 	$(PY) -m core.character.mjcf --check
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 data: $(INSTALLED)
 	$(PY) -m core.data.library

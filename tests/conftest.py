@@ -1,4 +1,12 @@
-"""Shared fixtures: the motion library is built once per test session into a temp cache."""
+"""Shared fixtures: the motion library is built once per test session into a temp cache.
+
+Every test process computes on one CPU core (the pytest-xdist worker gwN on the Nth core it
+may run on, a plain `pytest` on the first), pinned here before any test starts JAX. XLA
+sizes its thread pool and splits its work by the cores a process has, so 10 s of simulated
+contacts end apart: the walk specialist's mean error measured 0.066 m on two cores, 0.118 m
+on one (session 35). On one core the numbers the bars were measured at are the numbers
+every machine with this CPU computes, and `make test` runs one worker per core.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +15,20 @@ from pathlib import Path
 
 import pytest
 
+from core.cpu_cores import available_cores, pin_to_cores
 from core.data.library import MotionLibrary, load_library
+
+# The cores the test run was given, before any pin (tests of pinning itself need them). An
+# xdist controller stays unpinned, so that its workers inherit every core and each takes one.
+ALL_CORES = sorted(available_cores())
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    worker = os.environ.get("PYTEST_XDIST_WORKER")  # "gw3": xdist's fourth worker
+    if worker is None and config.getoption("numprocesses", None):
+        return  # the controller of `pytest -n N`: it runs no test
+    index = int(worker.removeprefix("gw")) if worker else 0
+    pin_to_cores([ALL_CORES[index % len(ALL_CORES)]])
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,7 @@
 """Pinning the process to CPU cores (core/cpu_cores.py): specs, every thread moved, and the
-refusal once JAX has sized its thread pool."""
+refusal once JAX has sized its thread pool. The test process itself is pinned to one core
+(conftest.py), so CORES here is that one core; the refusal is checked in a process given
+back every core the run had."""
 
 from __future__ import annotations
 
@@ -11,8 +13,9 @@ import textwrap
 import pytest
 from pydantic import ValidationError
 
-from core.cpu_cores import available_cores, parse_cores, pin_to_cores
+from core.cpu_cores import available_cores, parse_cores
 from server.settings import Settings
+from tests.conftest import ALL_CORES
 
 CORES = sorted(available_cores())
 
@@ -43,17 +46,18 @@ def test_pinning_moves_every_thread_and_jax_computes_on_it():
     script = textwrap.dedent(f"""
         import os, threading, time
         from pathlib import Path
+        os.sched_setaffinity(0, {ALL_CORES})  # every core the run had, not conftest's one
         from core.cpu_cores import jax_started, pin_to_cores
         early = threading.Thread(target=time.sleep, args=(5,), daemon=True)
         early.start()
         assert not jax_started()
-        assert pin_to_cores([{CORES[-1]}]) == {{{CORES[-1]}}}
+        assert pin_to_cores([{ALL_CORES[-1]}]) == {{{ALL_CORES[-1]}}}
         import jax.numpy as jnp
         assert float(jnp.arange(10.0).sum()) == 45.0
         masks = {{frozenset(os.sched_getaffinity(int(t.name)))
                  for t in Path("/proc/self/task").iterdir()}}
         print(len(list(Path("/proc/self/task").iterdir())), masks)
-        assert masks == {{frozenset({{{CORES[-1]}}})}}, masks
+        assert masks == {{frozenset({{{ALL_CORES[-1]}}})}}, masks
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
@@ -61,17 +65,28 @@ def test_pinning_moves_every_thread_and_jax_computes_on_it():
 
 
 def test_pinning_after_jax_started_is_refused_but_a_no_op_is_not():
-    import jax.numpy as jnp
-
-    float(jnp.ones(2).sum())  # this process has started JAX (as any test may have)
-    assert pin_to_cores(CORES) == frozenset(CORES)
-    if len(CORES) == 1:
+    """In a fresh process given every core the test run had (conftest pins this one to a
+    single core): once JAX has started, pinning to the cores it has is a no-op and to
+    fewer is refused, the affinity untouched."""
+    if len(ALL_CORES) == 1:
         pytest.skip("one core: nothing else to pin to")
-    with pytest.raises(RuntimeError, match="before the first JAX computation"):
-        pin_to_cores(CORES[:1])
-    assert available_cores() == frozenset(CORES)
-    with pytest.raises(ValueError, match="no cores"):
-        pin_to_cores([])
+    script = textwrap.dedent(f"""
+        import os
+        import pytest
+        os.sched_setaffinity(0, {ALL_CORES})
+        from core.cpu_cores import available_cores, pin_to_cores
+        import jax.numpy as jnp
+        float(jnp.ones(2).sum())  # JAX has started, its pool sized for {len(ALL_CORES)} cores
+        assert pin_to_cores({ALL_CORES}) == frozenset({ALL_CORES})
+        with pytest.raises(RuntimeError, match="before the first JAX computation"):
+            pin_to_cores({ALL_CORES[:1]})
+        assert available_cores() == frozenset({ALL_CORES})
+        with pytest.raises(ValueError, match="no cores"):
+            pin_to_cores([])
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
 
 
 def test_the_entry_points_leave_jax_unstarted_until_they_pin():
