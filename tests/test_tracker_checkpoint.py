@@ -56,11 +56,11 @@ def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
 def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,
                                                            library: MotionLibrary):
     """checkpoints/walk_specialist (session 16) keeps the character up for the whole 10 s of
-    the walk with its stance feet pinned, from the clip's first frame. Its mean error is
-    not repeatable: measured (session 35) 0.066 m alone on this 2-core machine, 0.118 m
-    under `taskset -c 1` and 0.145 m inside the whole suite: XLA's threads sum in another
-    order, and 10 s of contacts carry the difference, so the bar leaves room for all three."""
-    assert_walks(checkpoints / "walk_specialist", library, 301, 0.2, pin_feet)
+    the walk with its stance feet pinned, from the clip's first frame. Its mean error
+    depends on the cores XLA computes on (10 s of contacts carry on the order its threads
+    sum in): 0.066 m on both of this machine's, 0.118048 m on one, alone and inside the
+    whole suite (session 36), where conftest.py pins every test process to one core."""
+    assert_walks(checkpoints / "walk_specialist", library, 301, 0.13, pin_feet)
 
 
 def test_locomotion_tracker_walks_ten_seconds_of_walker_forward(checkpoints: Path,
