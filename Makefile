@@ -29,7 +29,8 @@ browser:
 
 # One pytest worker per core this shell may use, each pinned to its own core (tests/conftest.py);
 # idle workers take queued tests from busy ones (test_skills.py's training tests are the longest).
-TEST_WORKERS ?= $(shell nproc)
+# At most 4: each worker is a JAX process of its own, with its own compilations.
+TEST_WORKERS ?= $(shell n=$$(nproc); echo $$(( n < 4 ? n : 4 )))
 test: $(INSTALLED) browser
 	$(PY) -m ruff check .
 	$(PY) -m core.character.mjcf --check
