@@ -20,6 +20,16 @@ from tests.conftest import ALL_CORES
 CORES = sorted(available_cores())
 
 
+def run_with_every_core(script: str) -> None:
+    """Run `script` (indented as it likes) in a fresh Python given back every core the test
+    run had, not conftest's one; it must exit 0."""
+    widen = f"import os\nos.sched_setaffinity(0, {ALL_CORES})\n"
+    done = subprocess.run([sys.executable, "-c", widen + textwrap.dedent(script)],
+                          capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
 def test_specs_name_the_cores_taskset_would():
     assert parse_cores("") == parse_cores("  ") == frozenset(CORES)
     first = CORES[0]
@@ -43,10 +53,9 @@ def test_the_server_refuses_cores_it_cannot_run_on():
 def test_pinning_moves_every_thread_and_jax_computes_on_it():
     """In a fresh process: threads started before the pin (here one sleeping) and after it
     (XLA's) all end up on the one core, and the pool still computes."""
-    script = textwrap.dedent(f"""
-        import os, threading, time
+    run_with_every_core(f"""
+        import threading, time
         from pathlib import Path
-        os.sched_setaffinity(0, {ALL_CORES})  # every core the run had, not conftest's one
         from core.cpu_cores import jax_started, pin_to_cores
         early = threading.Thread(target=time.sleep, args=(5,), daemon=True)
         early.start()
@@ -59,9 +68,6 @@ def test_pinning_moves_every_thread_and_jax_computes_on_it():
         print(len(list(Path("/proc/self/task").iterdir())), masks)
         assert masks == {{frozenset({{{ALL_CORES[-1]}}})}}, masks
     """)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    assert done.returncode == 0, done.stderr[-2000:]
 
 
 def test_pinning_after_jax_started_is_refused_but_a_no_op_is_not():
@@ -70,10 +76,8 @@ def test_pinning_after_jax_started_is_refused_but_a_no_op_is_not():
     fewer is refused, the affinity untouched."""
     if len(ALL_CORES) == 1:
         pytest.skip("one core: nothing else to pin to")
-    script = textwrap.dedent(f"""
-        import os
+    run_with_every_core(f"""
         import pytest
-        os.sched_setaffinity(0, {ALL_CORES})
         from core.cpu_cores import available_cores, pin_to_cores
         import jax.numpy as jnp
         float(jnp.ones(2).sum())  # JAX has started, its pool sized for {len(ALL_CORES)} cores
@@ -84,17 +88,11 @@ def test_pinning_after_jax_started_is_refused_but_a_no_op_is_not():
         with pytest.raises(ValueError, match="no cores"):
             pin_to_cores([])
     """)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    assert done.returncode == 0, done.stderr[-2000:]
 
 
 def test_the_entry_points_leave_jax_unstarted_until_they_pin():
     """A module-level JAX array anywhere under these imports would start JAX, and pinning
     would then be refused (core/skills/balance.py's UP once did)."""
-    script = ("import bench.tracker, bench.serving, core.skills.train, server.__main__\n"
-              "from core.cpu_cores import jax_started\n"
-              "assert not jax_started()\n")
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
+    run_with_every_core("import bench.tracker, bench.serving, core.skills.train, server.__main__\n"
+                        "from core.cpu_cores import jax_started\n"
+                        "assert not jax_started()\n")
