@@ -39,11 +39,12 @@ LOCOMOTION = ("walk", "run", "walker_forward", "walker_turn_left0", "walker_turn
 
 
 def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None,
-                 assist: AssistConfig = NO_ASSIST, record_box: bool = False):
+                 assist: AssistConfig = NO_ASSIST, record_box: bool = False,
+                 record_q: bool = False):
     """jit-compiled rollout(q0 (35,), qd0 (34,), ref TrackTarget (T+1, ...), key)
     -> simulated link positions (T, 13, 3), with the optional root assist; with
     `record_box` (boxes thrown) also the box's position (T, 3) [m] and velocity (T, 3)
-    [m/s] after each step."""
+    [m/s] after each step, and with `record_q` (last) the humanoid's q (T, 35)."""
     sim_config = replace(tracker.sim_config, projectile=perturbation is not None)
     sys = load_system(sim_config)
 
@@ -63,11 +64,13 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
                              state, target, None, assist)
-            pos = sim_link_state(state).pos
+            out = (sim_link_state(state).pos,)
             if record_box:
                 box_q, box_qd = state.q[SKELETON.q_size:], state.qd[SKELETON.qd_size:]
-                return (state, key), (pos, box_q[:3], box_qd[:3])
-            return (state, key), pos
+                out += (box_q[:3], box_qd[:3])
+            if record_q:
+                out += (state.q[: SKELETON.q_size],)
+            return (state, key), out if len(out) > 1 else out[0]
 
         steps = ref.joints.shape[0] - 1
         _, out = jax.lax.scan(step, (state, key), jnp.arange(steps))
