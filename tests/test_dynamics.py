@@ -4,6 +4,8 @@ library's walk and run."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import mujoco
 import numpy as np
@@ -120,3 +122,17 @@ def test_the_walk_brax_simulates_is_physical_where_the_captured_one_is_not(
     assert simulated.num_frames == 301  # up for the whole 10 s
     assert summarize(clip_dynamics(simulated))["violating_share"] == 0.0
     assert summarize(clip_dynamics(library.motion("walk", 10.0)))["violating_share"] > 0.25
+
+
+def test_bench_prints_the_summaries_and_draws_the_figure(tmp_path, capsys) -> None:
+    """`python -m bench.clip_dynamics --no-simulation`: the table, then one JSON line."""
+    from bench.clip_dynamics import main
+
+    figure = tmp_path / "dynamics.png"
+    assert main(["--no-simulation", "--clips", "walk", "run", "--seconds", "2", "--json",
+                 "--plot", str(figure)]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(result["clips"]) == {"walk", "run"}
+    run = result["clips"]["run"]["reference"]
+    assert run["frames"] == 57 and run["flight_frames"] > 20  # 2 s at 30 fps, edges left out
+    assert figure.stat().st_size > 10_000
