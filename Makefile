@@ -9,6 +9,7 @@ INSTALLED := $(VENV)/.installed
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
+	train-locomotion-world-weighted \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -140,6 +141,19 @@ train-locomotion-lower-lr: $(INSTALLED)
 		--push-every 30 --push-at box_hits --iterations 7500 \
 		--init-from checkpoints/locomotion_all_pushed --run-dir runs/locomotion_lower_lr \
 		--export checkpoints/locomotion_lower_lr
+
+# The server's tracker since session 37: locomotion_lower_lr with the world body positions
+# weighted 1 (500 iterations), then 2 (225 more), where every recipe since session 9 weighed
+# them 0.2 (docs/tracker.md, session 37). About 1 h, each stage pinned to one core.
+train-locomotion-world-weighted: $(INSTALLED)
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
+		--push-every 30 --push-at box_hits --pos-weight 1 --iterations 8000 \
+		--init-from checkpoints/locomotion_lower_lr --run-dir runs/locomotion_world1 \
+		--export runs/locomotion_world1/export
+	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
+		--push-every 30 --push-at box_hits --pos-weight 2 --iterations 8225 \
+		--init-from runs/locomotion_world1/export --run-dir runs/locomotion_world_weighted \
+		--export checkpoints/locomotion_world_weighted
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

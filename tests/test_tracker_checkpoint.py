@@ -1,7 +1,8 @@
-"""The committed trackers: the server's (checkpoints/locomotion_lower_lr since session 35) is
-to keep the simulated character on the walk clip for 2 s (mean body-position error under
-8 cm, no fall; not yet: no fall, but 0.15 m), follows the walk and a captured left turn
-for 10 s, walker_forward closer than the server's before it, and stays up under thrown
+"""The committed trackers: the server's (checkpoints/locomotion_world_weighted since session
+37) is to keep the simulated character on the walk clip for 2 s (mean body-position error
+under 8 cm, no fall; not yet: no fall, but 0.10 m), follows the walk for 10 s closer than
+the server's before it (locomotion_lower_lr, which follows walker_forward closer than the
+one before it) and a captured left turn, and stays up under thrown
 boxes 8.5 s on average over 5 runs on walker_forward (locomotion_pushed, benched, 7.6 s);
 locomotion_pushed follows the second right turn for 10 s; the walk specialist keeps it on
 the walk with planted feet for 10 s, the locomotion tracker on walker_forward, the
@@ -46,7 +47,7 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 
 @pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
-                   "it walks the 2 s without a fall at 0.15 m mean error; strict, so this "
+                   "it walks the 2 s without a fall at 0.10 m mean error; strict, so this "
                    "fails once it passes")
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
@@ -91,8 +92,8 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
     from their first frames, where every tracker before session 24 fell within 5 s
-    (bench.tracker, sessions 30 and 35: walk 0.199 / 0.116 m, walker_turn_left1 - /
-    0.120 m)."""
+    (bench.tracker, sessions 30, 35 and 37: walk 0.199 / 0.116 / 0.055 m,
+    walker_turn_left1 - / 0.120 / 0.078 m)."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, 0.25, None, clip)
@@ -113,9 +114,10 @@ def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                     library: MotionLibrary):
     """With the evaluation's boxes thrown every second, the server's tracker stays up on
     walker_forward 8.5 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
-    measured 8.91 s, 4 of 5 up the whole 10 s), where locomotion_all_pushed stays up 10.0 s
-    (5 of 5), locomotion_more_pushes 8.91 s (4 of 5), locomotion_pushed 7.61 s (2 of 5) and
-    locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31, 33, 34 and 35).
+    measured 9.57 s, 4 of 5 up the whole 10 s), where locomotion_lower_lr stays up 8.91 s
+    (4 of 5), locomotion_all_pushed 10.0 s (5 of 5), locomotion_more_pushes 8.91 s (4 of
+    5), locomotion_pushed 7.61 s (2 of 5) and locomotion_continued 5.17 s (1 of 5;
+    bench.tracker, sessions 31, 33, 34, 35 and 37).
     One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())
@@ -135,13 +137,24 @@ def test_tracker_with_three_quarters_pushed_follows_walker_forward_closer(
                  "walker_forward")
 
 
-def test_servers_tracker_follows_walker_forward_closer_than_the_one_before(
+def test_lower_lr_tracker_follows_walker_forward_closer_than_the_one_before(
         checkpoints: Path, library: MotionLibrary):
-    """The server's tracker (session 35: locomotion_all_pushed trained 1,000 iterations more
-    at two fifths of its learning rate) keeps the character up for 10 s of walker_forward as
-    captured from its first frame, closer than locomotion_all_pushed, the server's in
-    session 34 (bench.tracker measured 0.053 m; locomotion_all_pushed 0.156 m)."""
-    assert_walks(checkpoints / DEFAULT_DIR.name, library, 301, 0.09, None, "walker_forward")
+    """checkpoints/locomotion_lower_lr (session 35: locomotion_all_pushed trained 1,000
+    iterations more at two fifths of its learning rate; the server's in sessions 35-36)
+    keeps the character up for 10 s of walker_forward as captured from its first frame,
+    closer than locomotion_all_pushed, the server's in session 34 (bench.tracker measured
+    0.053 m; locomotion_all_pushed 0.156 m)."""
+    assert_walks(checkpoints / "locomotion_lower_lr", library, 301, 0.09, None,
+                 "walker_forward")
+
+
+def test_servers_tracker_follows_the_walk_closer_than_the_one_before(
+        checkpoints: Path, library: MotionLibrary):
+    """The server's tracker (session 37: locomotion_lower_lr trained 725 iterations more with
+    the world body positions weighted 1, then 2, instead of 0.2) keeps the character up for
+    10 s of the walk as captured from its first frame, at half the error of
+    locomotion_lower_lr (bench.tracker measured 0.055 m; locomotion_lower_lr 0.116 m)."""
+    assert_walks(checkpoints / DEFAULT_DIR.name, library, 301, 0.08)
 
 
 def test_tracker_pushed_every_second_follows_the_walk_closer(checkpoints: Path,

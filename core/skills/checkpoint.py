@@ -21,11 +21,11 @@ from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
 
 # The server's tracker and every bench's default: the locomotion tracker trained with every
-# window pushed every second where the boxes land, then at a lower learning rate: about
-# the fewest falls under thrown boxes and the most flags reached (docs/tracker.md,
-# sessions 30-35). checkpoints/tracker is the all-clip recipe of `make train-tracker`
-# (session 9).
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_lower_lr"
+# window pushed every second where the boxes land, then at a lower learning rate, then with
+# the world body positions weighted up: the lowest errors on the walking clips and about
+# the fewest falls under thrown boxes (docs/tracker.md, sessions 30-37). checkpoints/tracker
+# is the all-clip recipe of `make train-tracker` (session 9).
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_world_weighted"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
