@@ -69,15 +69,32 @@ def _geom_local_points(skeleton: Skeleton) -> list[np.ndarray]:
     return out
 
 
-def collider_z_extent(pos: Array, rot: Array, skeleton: Skeleton = SKELETON) -> tuple[Array, Array]:
-    """Lowest and highest z (..., 13) [m] of each link's collision shapes, given link frames."""
+def _collider_points_by_link(pos: Array, rot: Array, skeleton: Skeleton):
+    """Per link, the world points (..., n, 3) [m] of `_geom_local_points` and their radii
+    (n,) [m], given link frames."""
     xp = xp_of(pos, rot)
-    lows, highs = [], []
     for i, local in enumerate(_geom_local_points(skeleton)):
         pts = xp.asarray(local[:, :3], dtype=pos.dtype)
         radius = xp.asarray(local[:, 3], dtype=pos.dtype)
         r = rot[..., i : i + 1, :] * xp.ones((*pts.shape[:1], 1), dtype=pos.dtype)
-        z = pos[..., i : i + 1, 2] + quat_rotate(r, pts * xp.ones_like(r[..., :3]))[..., 2]
-        lows.append(xp.min(z - radius, axis=-1))
-        highs.append(xp.max(z + radius, axis=-1))
+        yield pos[..., i : i + 1, :] + quat_rotate(r, pts * xp.ones_like(r[..., :3])), radius
+
+
+def collider_z_extent(pos: Array, rot: Array, skeleton: Skeleton = SKELETON) -> tuple[Array, Array]:
+    """Lowest and highest z (..., 13) [m] of each link's collision shapes, given link frames."""
+    xp = xp_of(pos, rot)
+    lows, highs = [], []
+    for world, radius in _collider_points_by_link(pos, rot, skeleton):
+        lows.append(xp.min(world[..., 2] - radius, axis=-1))
+        highs.append(xp.max(world[..., 2] + radius, axis=-1))
     return xp.stack(lows, axis=-1), xp.stack(highs, axis=-1)
+
+
+def collider_low_points(pos: Array, rot: Array, skeleton: Skeleton = SKELETON) -> Array:
+    """(..., P, 3) [m] the points of the collision shapes that can touch the floor first:
+    each sphere's and capsule end's bottom (its centre lowered by its radius), every box
+    corner; P is fixed by the skeleton."""
+    xp = xp_of(pos, rot)
+    down = xp.asarray([0.0, 0.0, 1.0], dtype=pos.dtype)
+    return xp.concatenate([world - radius[:, None] * down for world, radius
+                           in _collider_points_by_link(pos, rot, skeleton)], axis=-2)

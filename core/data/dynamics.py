@@ -15,9 +15,10 @@ force). Contact is judged generously (any point of a collision shape within
 4-5 cm, docs/tracker.md, session 24), so that a hovering capture is not held against a
 clip.
 
-Kinematics and momentum come from MuJoCo on the humanoid's MJCF (the model Brax simulates);
-velocities are the clip's finite differences (`Motion.qd`), accelerations their central
-differences again, at the clip's 30 fps.
+The centre of mass and the momentum come from MuJoCo on the humanoid's MJCF (the model Brax
+simulates), the points that can touch the floor from the skeleton's collision shapes
+(`core.character.kinematics.collider_low_points`); velocities are the clip's finite
+differences (`Motion.qd`), accelerations their central differences again, at 30 fps.
 """
 
 from __future__ import annotations
@@ -28,10 +29,9 @@ from functools import cache
 import mujoco
 import numpy as np
 
+from core.character.kinematics import collider_low_points
 from core.character.mjcf import HUMANOID_XML
 from core.data.motion import Motion, linear_velocity
-
-_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 
 
 @dataclass(frozen=True)
@@ -74,42 +74,22 @@ def physics_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_path(str(HUMANOID_XML))
 
 
-def lowest_points(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """(P, 3) [m] the points of the humanoid's collision shapes that can touch the floor:
-    each sphere's bottom, each capsule end's bottom, every box corner (the world plane left
-    out). P is fixed by the model."""
-    points = []
-    for g in range(model.ngeom):
-        if model.geom_bodyid[g] == 0:
-            continue  # the floor
-        centre, rot, size = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3), model.geom_size[g]
-        kind = model.geom_type[g]
-        if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
-            points.append(centre - [0.0, 0.0, size[0]])
-        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
-            half = rot[:, 2] * size[1]
-            points += [centre + half - [0.0, 0.0, size[0]], centre - half - [0.0, 0.0, size[0]]]
-        elif kind == mujoco.mjtGeom.mjGEOM_BOX:
-            points += list(centre + (_BOX_CORNERS * size) @ rot.T)
-        else:
-            raise ValueError(f"no lowest points for geom type {kind}")
-    return np.array(points)
-
-
-def whole_body_trajectory(q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Centre of mass (T, 3) [m], angular momentum about it (T, 3) [kg m^2/s] and
-    `lowest_points` (T, P, 3) [m] for MuJoCo-ordered q (T, 35), qd (T, 34)."""
+def whole_body_trajectory(q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre of mass (T, 3) [m] and angular momentum about it (T, 3) [kg m^2/s] for
+    MuJoCo-ordered q (T, 35), qd (T, 34)."""
     model = physics_model()
     data = mujoco.MjData(model)
-    com, momentum, points = [], [], []
+    com, momentum = [], []
     for qt, qdt in zip(q, qd, strict=True):
         data.qpos[:], data.qvel[:] = qt, qdt
-        mujoco.mj_forward(model, data)
+        # Only the stages the subtree momenta need, not a whole forward step's dynamics.
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_comVel(model, data)
         mujoco.mj_subtreeVel(model, data)
         com.append(data.subtree_com[1].copy())  # body 1 = pelvis: its subtree is the body
         momentum.append(data.subtree_angmom[1].copy())
-        points.append(lowest_points(model, data))
-    return np.array(com), np.array(momentum), np.array(points)
+    return np.array(com), np.array(momentum)
 
 
 def distance_outside_hull(point: np.ndarray, points: np.ndarray) -> float:
@@ -150,7 +130,8 @@ def _convex_hull(points: np.ndarray) -> np.ndarray:
 def clip_dynamics(motion: Motion, config: DynamicsConfig = DynamicsConfig()) -> ClipDynamics:
     """The floor's required force, moment and ZMP for every frame of `motion` (floor at z = 0)."""
     model = physics_model()
-    com, momentum, points = whole_body_trajectory(motion.q, motion.qd)
+    com, momentum = whole_body_trajectory(motion.q, motion.qd)
+    points = collider_low_points(motion.link_pos, motion.link_rot)  # (T, P, 3)
     dt = 1.0 / motion.fps
     mass = float(model.body_subtreemass[1])
     force = mass * (linear_velocity(linear_velocity(com, dt), dt) - model.opt.gravity)
@@ -176,7 +157,8 @@ def summarize(dyn: ClipDynamics, config: DynamicsConfig = DynamicsConfig(),
     (one-sided differences there)."""
     keep = slice(edge_frames, len(dyn.com) - edge_frames)
     force, moment = dyn.residual_force[keep], dyn.residual_moment[keep]
-    weight = float(physics_model().body_subtreemass[1]) * -float(physics_model().opt.gravity[2])
+    model = physics_model()
+    weight = float(model.body_subtreemass[1]) * -float(model.opt.gravity[2])
     loaded = dyn.force[keep, 2] >= config.loaded_fraction * weight
     gap = dyn.support_gap[keep][loaded & ~dyn.in_flight[keep]]
     return {
