@@ -63,3 +63,15 @@ def save_json(path: Path, data: dict[str, Any]) -> None:
 
 def load_json(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
+
+
+def drop_log_after(log_path: Path, iteration: int) -> None:
+    """Remove the records of iterations past `iteration` from the log: a run stopped between
+    checkpoints logged iterations its saved state never reached, and resuming repeats them
+    (the card's optimiser time sums the log's per-iteration seconds)."""
+    if not log_path.exists():
+        return
+    lines = log_path.read_text().splitlines()
+    kept = [line for line in lines if json.loads(line)["iteration"] <= iteration]
+    if len(kept) < len(lines):
+        log_path.write_text("".join(line + "\n" for line in kept))

@@ -3,6 +3,7 @@ normalisation, a tiny training run with resume, and the export / load round trip
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -141,6 +142,10 @@ def test_tiny_training_resume_export_and_load(pairs: list, encoder: TextEncoder,
     run_dir = tmp_path / "run"
     state = train(config, TINY, run_dir, pairs, pairs[:16], encoder=encoder, progress=False)
     assert state.iteration == 40
+    # As if stopped after logging an iteration its saved state never reached: resuming
+    # drops that record and logs the iteration once, as it ran.
+    with (run_dir / "log.jsonl").open("a") as f:
+        f.write(json.dumps({"iteration": 41, "loss": float("nan")}) + "\n")
     state = train(replace(config, iterations=45), TINY, run_dir, pairs, pairs[:16],
                   encoder=encoder, progress=False)
     log = read_log(run_dir)

@@ -458,6 +458,10 @@ def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
     skill = replace(TINY_SKILL, action_scale=1.5, balance_feedback=True)
     sim = replace(FAST_SIM, limit_total_torque=True, solver_iterations=8)
     train(config, skill, sim, tmp_path, progress=False)
+    # As if stopped after logging an iteration its saved state never reached: resuming
+    # drops that record and logs the iteration once, as it ran.
+    with (tmp_path / "log.jsonl").open("a") as f:
+        f.write(json.dumps({"iteration": 3, "loss": float("nan")}) + "\n")
     resumed = train(replace(config, iterations=3), skill, sim, tmp_path, progress=False)
     assert resumed.iteration == 3
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]

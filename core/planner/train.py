@@ -35,7 +35,7 @@ import optax
 from flax import serialization
 from tqdm import tqdm
 
-from core.checkpoint import load_json, load_tensors, save_json, save_tensors
+from core.checkpoint import drop_log_after, load_json, load_tensors, save_json, save_tensors
 from core.data.library import default_cache_dir
 from core.planner.features import (
     FEATURE_SIZE,
@@ -415,6 +415,7 @@ def run_loop(step: StepFn, state: TrainState, iterations: int, run_dir: Path,
     shows the `shown` metrics, and the state is saved every `checkpoint_every` and at the end.
     """
     log_path = run_dir / "log.jsonl"
+    drop_log_after(log_path, state.iteration)
     bar = tqdm(total=iterations, initial=state.iteration, disable=not progress, desc=desc,
                dynamic_ncols=True)
     params, ema, opt_state, key = state.params, state.ema, state.opt_state, state.key

@@ -28,7 +28,7 @@ import optax
 from flax import serialization
 from tqdm import tqdm
 
-from core.checkpoint import load_json, save_json
+from core.checkpoint import drop_log_after, load_json, save_json
 from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
@@ -457,6 +457,7 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     save_json(run_dir / "normalizer.json", {k: np.asarray(v).tolist()
                                             for k, v in norm._asdict().items()})
     log_path = run_dir / "log.jsonl"
+    drop_log_after(log_path, state.iteration)
     bar = tqdm(total=config.iterations, initial=state.iteration, disable=not progress,
                desc="tracker", dynamic_ncols=True)
     params, opt_state, key = state.params, state.opt_state, state.key
