@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
-	train-locomotion-world-weighted \
+	train-locomotion-world-weighted train-locomotion-world-weight4 \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -134,11 +134,13 @@ train-locomotion-all-pushed: $(INSTALLED)
 		--push-at box_hits --iterations 6500 --init-from checkpoints/locomotion_more_pushes \
 		--run-dir runs/locomotion_all_pushed --export checkpoints/locomotion_all_pushed
 
-# The server's tracker since session 35: locomotion_all_pushed at two fifths the step size.
-# Its --learning-rate comes after PUSHED_RECIPE's 5e-5, and argparse keeps the last one.
+# The server's tracker in sessions 35-36: locomotion_all_pushed at two fifths the step size.
+# Its --learning-rate comes after PUSHED_RECIPE's 5e-5, and argparse keeps the last one (as
+# the world-weighted stages' --pos-weight comes after LONG_WINDOWS' 0.2).
+LOWER_LR_RECIPE = $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 --push-every 30 \
+	--push-at box_hits
 train-locomotion-lower-lr: $(INSTALLED)
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
-		--push-every 30 --push-at box_hits --iterations 7500 \
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) --iterations 7500 \
 		--init-from checkpoints/locomotion_all_pushed --run-dir runs/locomotion_lower_lr \
 		--export checkpoints/locomotion_lower_lr
 
@@ -146,14 +148,20 @@ train-locomotion-lower-lr: $(INSTALLED)
 # weighted 1 (500 iterations), then 2 (225 more), where every recipe since session 9 weighed
 # them 0.2 (docs/tracker.md, session 37). About 1 h, each stage pinned to one core.
 train-locomotion-world-weighted: $(INSTALLED)
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
-		--push-every 30 --push-at box_hits --pos-weight 1 --iterations 8000 \
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) --pos-weight 1 --iterations 8000 \
 		--init-from checkpoints/locomotion_lower_lr --run-dir runs/locomotion_world1 \
 		--export runs/locomotion_world1/export
-	$(PY) -m core.skills.train $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 \
-		--push-every 30 --push-at box_hits --pos-weight 2 --iterations 8225 \
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) --pos-weight 2 --iterations 8225 \
 		--init-from runs/locomotion_world1/export --run-dir runs/locomotion_world_weighted \
 		--export checkpoints/locomotion_world_weighted
+
+# The server's tracker since session 38: locomotion_world_weighted with the world body
+# positions weighted 4 for 1,075 iterations more (docs/tracker.md, session 38). About 1.2 h
+# pinned to one core.
+train-locomotion-world-weight4: $(INSTALLED)
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) --pos-weight 4 --iterations 9300 \
+		--init-from checkpoints/locomotion_world_weighted \
+		--run-dir runs/locomotion_world_weight4 --export checkpoints/locomotion_world_weight4
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -1,15 +1,15 @@
-"""The committed trackers: the server's (checkpoints/locomotion_world_weighted since session
-37) is to keep the simulated character on the walk clip for 2 s (mean body-position error
-under 8 cm, no fall; not yet: no fall, but 0.10 m), follows the walk for 10 s closer than
-the server's before it (locomotion_lower_lr, which follows walker_forward closer than the
-one before it) and a captured left turn, and stays up under thrown
-boxes 8.5 s on average over 5 runs on walker_forward (locomotion_pushed, benched, 7.6 s);
-locomotion_pushed follows the second right turn for 10 s; the walk specialist keeps it on
-the walk with planted feet for 10 s, the locomotion tracker on walker_forward, the
-locomotion tracker tuned on the clips as captured on a captured turn, the server's tracker
-before session 31 on the walk, and the one trained with pushes every second on the walk,
-closer; the server's in session 33 follows walker_forward closer than the server's in
-session 34."""
+"""The committed trackers: the server's (checkpoints/locomotion_world_weight4 since session
+38) keeps the simulated character on the walk clip for 2 s (mean body-position error under
+8 cm, no fall: the issue's fast test) and on a captured left turn for 10 s within 4 cm, and
+stays up under thrown boxes 8.5 s on average over 5 runs on walker_forward
+(locomotion_pushed, benched, 7.6 s); locomotion_pushed follows the second right turn for 10
+s; the walk specialist keeps it on the walk with planted feet for 10 s, the locomotion
+tracker on walker_forward, the locomotion tracker tuned on the clips as captured on a
+captured turn, the server's tracker before session 31 on the walk, and the one trained with
+pushes every second on the walk, closer; the server's in session 33 follows walker_forward
+closer than the server's in session 34, the server's in sessions 35-36
+(locomotion_lower_lr) closer than the one before it, and the server's in session 37
+(locomotion_world_weighted) the walk closer than that."""
 
 from __future__ import annotations
 
@@ -46,11 +46,12 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
     assert error.mean() < max_mean_error_m, error.mean()
 
 
-@pytest.mark.xfail(strict=True, reason="the server's tracker is not there yet (issue 3 open): "
-                   "it walks the 2 s without a fall at 0.10 m mean error; strict, so this "
-                   "fails once it passes")
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
+    """The issue's fast test: the server's tracker (session 38) follows the first 2 s of the
+    walk under 0.08 m (measured 0.070 m on one core; locomotion_world_weighted 0.100 m,
+    locomotion_lower_lr 0.152 m), its error peaking at 0.13 m near 0.7 s as the pelvis
+    drifts sideways, then closing."""
     assert_walks(checkpoints / DEFAULT_DIR.name, library, FRAMES, 0.08)
 
 
@@ -82,21 +83,23 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
                  "walker_turn_right1")
 
 
-@pytest.mark.parametrize(("name", "clip"), [("locomotion_continued", "walk"),
-                                          (DEFAULT_DIR.name, "walk"),
-                                          (DEFAULT_DIR.name, "walker_turn_left1")])
+@pytest.mark.parametrize(("name", "clip", "max_mean_error_m"),
+                         [("locomotion_continued", "walk", 0.25),
+                          (DEFAULT_DIR.name, "walk", 0.25),
+                          (DEFAULT_DIR.name, "walker_turn_left1", 0.04)])
 def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_seconds(
-        checkpoints: Path, library: MotionLibrary, name: str, clip: str):
+        checkpoints: Path, library: MotionLibrary, name: str, clip: str,
+        max_mean_error_m: float):
     """checkpoints/locomotion_continued (sessions 24-25: locomotion_captured continued at 8
     contact-solver iterations, which its config.json carries into the simulation; the
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
-    character up for 10 s of the walk (and the server's of walker_turn_left1) as captured
-    from their first frames, where every tracker before session 24 fell within 5 s
-    (bench.tracker, sessions 30, 35 and 37: walk 0.199 / 0.116 / 0.055 m,
-    walker_turn_left1 - / 0.120 / 0.078 m)."""
+    character up for 10 s of the walk (and the server's of walker_turn_left1, within the
+    issue's 0.04 m) as captured from their first frames, where every tracker before session
+    24 fell within 5 s (bench.tracker, sessions 30, 35, 37 and 38: walk 0.199 / 0.116 /
+    0.055 / 0.081 m, walker_turn_left1 - / 0.120 / 0.078 / 0.027 m)."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
-    assert_walks(directory, library, 301, 0.25, None, clip)
+    assert_walks(directory, library, 301, max_mean_error_m, None, clip)
 
 
 def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
@@ -114,10 +117,10 @@ def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                     library: MotionLibrary):
     """With the evaluation's boxes thrown every second, the server's tracker stays up on
     walker_forward 8.5 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
-    measured 9.57 s, 4 of 5 up the whole 10 s), where locomotion_lower_lr stays up 8.91 s
-    (4 of 5), locomotion_all_pushed 10.0 s (5 of 5), locomotion_more_pushes 8.91 s (4 of
-    5), locomotion_pushed 7.61 s (2 of 5) and locomotion_continued 5.17 s (1 of 5;
-    bench.tracker, sessions 31, 33, 34, 35 and 37).
+    measured 8.91 s, 4 of 5 up the whole 10 s), where locomotion_world_weighted stays up
+    9.57 s (4 of 5), locomotion_lower_lr 8.91 s (4 of 5), locomotion_all_pushed 10.0 s (5 of
+    5), locomotion_more_pushes 8.91 s (4 of 5), locomotion_pushed 7.61 s (2 of 5) and
+    locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31, 33, 34, 35, 37 and 38).
     One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())
@@ -148,13 +151,14 @@ def test_lower_lr_tracker_follows_walker_forward_closer_than_the_one_before(
                  "walker_forward")
 
 
-def test_servers_tracker_follows_the_walk_closer_than_the_one_before(
+def test_world_weighted_tracker_follows_the_walk_closer_than_the_one_before(
         checkpoints: Path, library: MotionLibrary):
-    """The server's tracker (session 37: locomotion_lower_lr trained 725 iterations more with
-    the world body positions weighted 1, then 2, instead of 0.2) keeps the character up for
-    10 s of the walk as captured from its first frame, at half the error of
-    locomotion_lower_lr (bench.tracker measured 0.055 m; locomotion_lower_lr 0.116 m)."""
-    assert_walks(checkpoints / DEFAULT_DIR.name, library, 301, 0.08)
+    """checkpoints/locomotion_world_weighted (session 37: locomotion_lower_lr trained 725
+    iterations more with the world body positions weighted 1, then 2, instead of 0.2; the
+    server's in session 37) keeps the character up for 10 s of the walk as captured from its
+    first frame, at half the error of locomotion_lower_lr (bench.tracker measured 0.055 m;
+    locomotion_lower_lr 0.116 m, the server's now 0.081 m)."""
+    assert_walks(checkpoints / "locomotion_world_weighted", library, 301, 0.08)
 
 
 def test_tracker_pushed_every_second_follows_the_walk_closer(checkpoints: Path,

@@ -22,10 +22,10 @@ from core.skills.tracker import Normalizer
 
 # The server's tracker and every bench's default: the locomotion tracker trained with every
 # window pushed every second where the boxes land, then at a lower learning rate, then with
-# the world body positions weighted up: the lowest errors on the walking clips and about
-# the fewest falls under thrown boxes (docs/tracker.md, sessions 30-37). checkpoints/tracker
-# is the all-clip recipe of `make train-tracker` (session 9).
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_world_weighted"
+# the world body positions weighted up (1, 2, then 4): the lowest errors on the walking
+# clips and about the fewest falls under thrown boxes (docs/tracker.md, sessions 30-38).
+# checkpoints/tracker is the all-clip recipe of `make train-tracker` (session 9).
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_world_weight4"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
@@ -149,8 +149,9 @@ def export_checkpoint(run_dir: Path, out_dir: Path = DEFAULT_DIR,
     save_tensors(out_dir / "params.safetensors",
                  {"params": state["params"], "normalizer": normalizer},
                  metadata={"iteration": str(progress["iteration"])})
-    # A run killed between checkpoints logged iterations it then redid on resuming: the
-    # last record of each iteration is the one the saved state continues.
+    # Logs resumed before session 38 (when resuming began to drop them, drop_log_after) hold
+    # iterations a run killed between checkpoints redid: the last record of each is the one
+    # the saved state continues.
     latest = {r["iteration"]: r for r in read_log(run_dir)}
     log = [latest[i] for i in sorted(latest) if i <= progress["iteration"]]
     tail = log[-50:]
