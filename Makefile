@@ -10,6 +10,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
+	train-locomotion-world-weight8 \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -162,6 +163,19 @@ train-locomotion-world-weight4: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) --pos-weight 4 --iterations 9300 \
 		--init-from checkpoints/locomotion_world_weighted \
 		--run-dir runs/locomotion_world_weight4 --export checkpoints/locomotion_world_weight4
+
+# The server's tracker since session 39: locomotion_world_weight4 with the walk's and
+# walker_forward's windows drawn twice as often, 1,000 iterations at the same weight 4, then
+# 800 with the world body positions weighted 8 (docs/tracker.md, session 39). About 1 h,
+# each stage pinned to one core.
+WALKS_WEIGHTED = --clip-weights 2 1 2 1 1 1.5 3
+train-locomotion-world-weight8: $(INSTALLED)
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 4 \
+		--iterations 10300 --init-from checkpoints/locomotion_world_weight4 \
+		--run-dir runs/locomotion_walks_weighted --export runs/locomotion_walks_weighted/export
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
+		--iterations 11100 --init-from runs/locomotion_walks_weighted/export \
+		--run-dir runs/locomotion_world_weight8 --export checkpoints/locomotion_world_weight8
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
