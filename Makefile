@@ -137,7 +137,8 @@ train-locomotion-all-pushed: $(INSTALLED)
 
 # The server's tracker in sessions 35-36: locomotion_all_pushed at two fifths the step size.
 # Its --learning-rate comes after PUSHED_RECIPE's 5e-5, and argparse keeps the last one (as
-# the world-weighted stages' --pos-weight comes after LONG_WINDOWS' 0.2).
+# the world-weighted stages' --pos-weight comes after LONG_WINDOWS' 0.2, and WALKS_WEIGHTED's
+# --clip-weights after PUSHED_RECIPE's).
 LOWER_LR_RECIPE = $(PUSHED_RECIPE) --learning-rate 2e-5 --push-share 1.0 --push-every 30 \
 	--push-at box_hits
 train-locomotion-lower-lr: $(INSTALLED)

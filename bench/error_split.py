@@ -9,7 +9,7 @@ tests/test_tracker_checkpoint.py), and the mean body-position error is split int
 offset from the reference across the floor (and its mean to the side, y) and the error of
 the pose about the pelvis (every link relative to its pelvis, sim against reference). Prints
 a table; with --json the last line is {"tracker": DIR, "clips": {name: {...}}}. Results:
-docs/tracker.md, sessions 37 and 38.
+docs/tracker.md, sessions 37-39.
 """
 
 from __future__ import annotations
