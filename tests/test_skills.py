@@ -32,10 +32,12 @@ from core.skills.train import (
     is_push,
     make_lead_in,
     make_optimizer,
+    make_push,
     make_rollout_loss,
     pose_error,
     push_step,
     slow_start,
+    tracking_share,
     train,
 )
 from core.skills.warm_start import warm_start
@@ -203,7 +205,7 @@ def test_lead_in_starts_the_window_at_the_frame_it_reached(library):
     state0 = init(FAST_SIM, sys, bank.q[start], bank.qd[start])
     drawn = set()
     for seed in range(6):
-        state, steps = lead_in(params, jax.random.PRNGKey(seed), start, state0)
+        state, steps = lead_in(params, jax.random.PRNGKey(seed), start, state0, jnp.int32(-1))
         drawn.add(int(steps))
         np.testing.assert_allclose(np.asarray(humanoid_q(state)),
                                    np.asarray(bank.q[start + steps]), atol=1e-6)
@@ -329,6 +331,85 @@ def test_a_window_is_pushed_again_every_push_every_steps():
     progress["train"]["push_at"] = "box_hits"
     assert " --push-at box_hits" in command_flags(progress)
     assert "one push of a link drawn as often as the boxes hit it" in _data_line(progress)
+
+
+def test_the_lead_in_is_pushed_on_the_windows_rhythm(library):
+    """With `push_lead_in` the lead-in is pushed where the schedule says, before the window
+    starts (so that the window starts recovering), and only on steps it runs: a push due
+    after its drawn length leaves it as it was. Without a push it draws as before."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    sys = load_system(FAST_SIM)
+    config = replace(TrainConfig(), lead_in=5, replay_threshold_m=10.0, push_share=1.0,
+                     push_every=30, push_lead_in=True)
+    skill = replace(TINY_SKILL, residual_on_feedforward=True)
+    lead_in = jax.jit(make_lead_in(config, FAST_SIM, sys, SkillCVAE(skill), bank,
+                                   normalizer_from_bank(bank)))
+    params = jax.tree.map(jnp.zeros_like, init_params(skill, seed=0))
+    start = jnp.asarray(5)
+    state0 = init(FAST_SIM, sys, bank.q[start], bank.qd[start])
+    seen = set()
+    for seed in range(8):
+        key = jax.random.PRNGKey(seed)
+        unpushed, steps = lead_in(params, key, start, state0, jnp.int32(-1))
+        for first in (0, 3):
+            pushed, same_steps = lead_in(params, key, start, state0, jnp.int32(first))
+            assert int(same_steps) == int(steps)
+            moved = float(jnp.max(jnp.abs(humanoid_qd(pushed) - humanoid_qd(unpushed))))
+            if int(steps) > first:
+                assert moved > 0.05, (seed, first, int(steps))
+                seen.add("pushed")
+            else:
+                assert moved == 0.0, (seed, first, int(steps))
+                seen.add("not yet")
+    assert seen == {"pushed", "not yet"}
+    with pytest.raises(ValueError, match="push_every"):
+        make_rollout_loss(replace(config, push_every=0), skill, FAST_SIM, sys, SkillCVAE(skill),
+                          bank, normalizer_from_bank(bank))
+
+
+def test_push_scale_multiplies_the_impulse_and_the_card_says_so(library):
+    """The same draw with `push_scale` 2 changes every velocity twice as much (the impulse
+    enters qd linearly: M^-1 J^T p); the card's command and data line name both options."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk",))
+    sys = load_system(FAST_SIM)
+    state = init(FAST_SIM, sys, bank.q[5], bank.qd[5])
+    key, now = jax.random.PRNGKey(4), jnp.bool_(True)
+    base = replace(TrainConfig(), push_share=1.0, push_every=30, push_at="box_hits")
+    kicks = [humanoid_qd(make_push(replace(base, push_scale=scale), FAST_SIM, sys)(
+        state, key, now)) - humanoid_qd(state) for scale in (1.0, 2.0)]
+    assert float(jnp.max(jnp.abs(kicks[0]))) > 0.1
+    np.testing.assert_allclose(np.asarray(kicks[1]), 2 * np.asarray(kicks[0]), rtol=1e-4,
+                               atol=1e-5)
+    unmoved = make_push(base, FAST_SIM, sys)(state, key, jnp.bool_(False))
+    np.testing.assert_array_equal(np.asarray(humanoid_qd(unmoved)), np.asarray(bank.qd[5]))
+    progress = {"train": json.loads(json.dumps(asdict(replace(base, push_scale=1.25,
+                                                               push_lead_in=True)))),
+                "skill": asdict(SkillConfig()), "sim": asdict(SimConfig()),
+                "library_hash": "0123", "iteration": 10}
+    assert " --push-lead-in --push-scale 1.25" in command_flags(progress)
+    assert ("every 30 control steps, from the lead-in on, like a hit of the evaluation's "
+            "box scaled by 1.25") in _data_line(progress)
+
+
+def test_tracking_terms_ramp_back_up_after_each_push():
+    """With `push_grace` the tracking terms count 1/(N+1), 2/(N+1), ... on the N steps
+    from each push on, and fully elsewhere, in unpushed windows and without a grace; the
+    card names it."""
+    steps = jnp.arange(48)
+    config = replace(TrainConfig(), push_share=1.0, push_every=30, push_grace=3)
+    share = np.asarray(tracking_share(config, jnp.int32(5), steps))
+    expected = np.ones(48)
+    expected[[5, 6, 7, 35, 36, 37]] = [0.25, 0.5, 0.75, 0.25, 0.5, 0.75]
+    np.testing.assert_allclose(share, expected)
+    np.testing.assert_allclose(np.asarray(tracking_share(config, jnp.int32(-1), steps)), 1.0)
+    once = np.asarray(tracking_share(replace(config, push_every=0), jnp.int32(5), steps))
+    np.testing.assert_allclose(once[[4, 5, 8, 35]], [1.0, 0.25, 1.0, 1.0])
+    assert float(tracking_share(replace(config, push_grace=0), jnp.int32(5), 5)) == 1.0
+    progress = {"train": json.loads(json.dumps(asdict(config))), "skill": asdict(SkillConfig()),
+                "sim": asdict(SimConfig()), "library_hash": "0123", "iteration": 10}
+    assert " --push-grace 3" in command_flags(progress)
+    assert "the tracking terms ramped back up over 3 control steps after each" in _data_line(
+        progress)
 
 
 def test_a_pushed_window_rolls_out_differently(library):

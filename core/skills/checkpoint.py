@@ -97,7 +97,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "slow_start_ramp": "--slow-start-ramp",
                "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share",
                "push_share": "--push-share", "push_every": "--push-every",
-               "push_at": "--push-at"}
+               "push_at": "--push-at", "push_lead_in": "--push-lead-in",
+               "push_scale": "--push-scale", "push_grace": "--push-grace"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward"}
@@ -235,8 +236,15 @@ def _data_line(progress: dict) -> str:
                  if train.get("push_at") == "box_hits" else "the pelvis")
         pushes = (f"pushes of {where} every {every} control steps" if every
                   else f"one push of {where}")
-        parts.append(f"{train['push_share']:.0%} of the windows with {pushes} like a hit of "
-                     "the evaluation's box (core.sim.perturbation.push)")
+        scale = train.get("push_scale", 1.0)
+        scaled = f" scaled by {scale:g}" if scale != 1.0 else ""
+        from_lead_in = ", from the lead-in on," if train.get("push_lead_in") else ""
+        grace = train.get("push_grace", 0)
+        graced = (f", the tracking terms ramped back up over {grace} control steps after each"
+                  if grace else "")
+        parts.append(f"{train['push_share']:.0%} of the windows with {pushes}{from_lead_in} "
+                     f"like a hit of the evaluation's box{scaled} "
+                     f"(core.sim.perturbation.push){graced}")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 
 

@@ -118,6 +118,19 @@ class TrainConfig:
     # (a link drawn as often as the evaluation's boxes hit it, core.sim.perturbation
     # BOX_HIT_LINKS: arms and legs more than the pelvis).
     push_at: str = "pelvis"
+    # Start the pushes in the lead-in, on the same rhythm of one every `push_every` steps,
+    # so that windows begin part-way through the recovery from a hit, as the evaluation's
+    # runs go on after their first box; otherwise the lead-in follows the reference
+    # unpushed and every window starts on track. Needs push_every > 0.
+    push_lead_in: bool = False
+    # Impulses this many times the evaluation's box hits (PushConfig's magnitudes): > 1
+    # trains on harder hits than the ones the tracker is judged by.
+    push_scale: float = 1.0
+    # For this many control steps after each push the tracking terms (all but the balance
+    # term) count less, from 1 / (push_grace + 1) just after it back up to all of it, so
+    # that the gradient lets a hit body step away from the reference and come back, where
+    # the full terms hold it to the reference however it falls. 0 = none.
+    push_grace: int = 0
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -192,31 +205,66 @@ def demo_replay(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any
     return jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state), reset
 
 
+def make_push(config: TrainConfig, sim_config: SimConfig, sys: Any):
+    """maybe_push(state, key, now) -> state: the state hit by an impulse like a box's
+    (`config.push_at` says where, `config.push_scale` how hard) when `now`, else as it is."""
+    at_box_hits = config.push_at == "box_hits"
+    base = PushConfig(links=BOX_HIT_LINKS) if at_box_hits else PushConfig()
+    pushes = replace(base, min_impulse=base.min_impulse * config.push_scale,
+                     max_impulse=base.max_impulse * config.push_scale)
+
+    def pushed(state: Any, key: jax.Array) -> Any:
+        link = 0
+        if at_box_hits:  # pelvis runs draw what they drew before
+            key, link_key = jax.random.split(key)
+            link = random_link(pushes, link_key)
+        return push(sim_config, sys, state, random_impulse(pushes, key), link)
+
+    def maybe_push(state: Any, key: jax.Array, now: jax.Array) -> Any:
+        # A branch, not a select: the windows run one after another (lax.map), so the
+        # push's mass-matrix solve (and the link's draw) is paid once per push, not every
+        # step.
+        return jax.lax.cond(now, pushed, lambda s, _: s, state, key)
+
+    return maybe_push
+
+
 def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: SkillCVAE,
                  bank: ReferenceBank, norm: Normalizer):
-    """lead_in(params, key, start, state) -> (state, steps): the policy's own tracking from
-    `state` at reference frame `start` for a random 0..`config.lead_in` steps (demo replay
-    on, no gradient). The window that follows starts at frame start + steps from there."""
+    """lead_in(params, key, start, state, pushed_at) -> (state, steps): the policy's own
+    tracking from `state` at reference frame `start` for a random 0..`config.lead_in` steps
+    (demo replay on, no gradient), pushed from step `pushed_at` on (-1: never) when
+    `config.push_lead_in`. The window that follows starts at frame start + steps there."""
+    maybe_push = make_push(config, sim_config, sys)
 
-    def lead_in(params: Any, key: jax.Array, start: jax.Array, state: Any
-                ) -> tuple[Any, jax.Array]:
+    def lead_in(params: Any, key: jax.Array, start: jax.Array, state: Any,
+                pushed_at: jax.Array) -> tuple[Any, jax.Array]:
         params, state = jax.lax.stop_gradient((params, state))
         length_key, key = jax.random.split(key)
         steps = jax.random.randint(length_key, (), 0, config.lead_in + 1)
         q, qd, ref = bank.window(start, config.lead_in + 1)
         targets = reference_target(ref, q, qd)
+        # Keys for pushes are split off only when the lead-in pushes, so that runs without
+        # it draw exactly what they drew before.
+        push_keys = ()
+        if config.push_lead_in:
+            push_key, key = jax.random.split(key)
+            push_keys = (jax.random.split(push_key, config.lead_in),)
 
         def step(state, inputs):
-            t, z_key = inputs
+            t, z_key, *push_key = inputs
+            now = state
+            if push_key:
+                now = maybe_push(state, push_key[0], is_push(config, pushed_at, t) & (t < steps))
             target = jax.tree.map(lambda x: x[t + 1], targets)
-            moved, _ = track(sim_config, sys, model, params, norm, state, target, z_key)
+            moved, _ = track(sim_config, sys, model, params, norm, now, target, z_key)
             moved, _ = demo_replay(config, sim_config, sys, moved,
                                    body_error(sim_link_state(moved).pos, target.links.pos),
                                    q[t + 1], qd[t + 1])
             return jax.tree.map(lambda m, s: jnp.where(t < steps, m, s), moved, state), None
 
         state, _ = jax.lax.scan(step, state, (jnp.arange(config.lead_in),
-                                              jax.random.split(key, config.lead_in)))
+                                              jax.random.split(key, config.lead_in), *push_keys))
         return state, steps
 
     return lead_in
@@ -234,8 +282,9 @@ def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
 
 
 def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
-    """The control step of a window at which its pelvis is first pushed: uniform in
-    [0, `config.push_before`) with probability `config.push_share`, else -1 (never)."""
+    """The control step at which a window is first pushed, counted from the window's start
+    (from its lead-in's with `config.push_lead_in`): uniform in [0, `config.push_before`)
+    with probability `config.push_share`, else -1 (never)."""
     pick_key, step_key = jax.random.split(key)
     pushed = jax.random.uniform(pick_key) < config.push_share
     step = jax.random.randint(step_key, (), 0, config.push_before)
@@ -251,18 +300,34 @@ def is_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Arra
     return (pushed_at >= 0) & (since >= 0) & (since % config.push_every == 0)
 
 
+def tracking_share(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
+    """() the weight of the tracking terms at step `t` of the push schedule (`is_push`'s
+    steps): (since + 1) / (push_grace + 1) for the `push_grace` steps after a push at
+    `since` steps back, 1 elsewhere and with no grace."""
+    if config.push_grace <= 0:
+        return jnp.float32(1.0)
+    since = t - pushed_at
+    if config.push_every > 0:
+        since = since % config.push_every
+    recovering = (pushed_at >= 0) & (t >= pushed_at) & (since < config.push_grace)
+    return jnp.where(recovering, (since + 1) / (config.push_grace + 1), 1.0)
+
+
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
                       model: SkillCVAE, bank: ReferenceBank, norm: Normalizer):
     """loss(params, key, start) -> (scalar, Metrics) for one window from frame `start`
     (after the lead-in, when `config.lead_in` > 0)."""
+    if config.push_lead_in and config.push_every <= 0:
+        raise ValueError("push_lead_in keeps the pushes' rhythm into the window: it needs "
+                         "push_every > 0")
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
-    at_box_hits = config.push_at == "box_hits"
-    pushes = PushConfig(links=BOX_HIT_LINKS) if at_box_hits else PushConfig()
+    maybe_push = make_push(config, sim_config, sys)
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
         # Keys for pushes are split off only when there are pushes, so that runs without
         # them draw exactly what they drew before pushes existed.
+        pushed_at = jnp.int32(-1)
         if config.push_share > 0.0:
             push_key, key = jax.random.split(key)
             pushed_at = push_step(config, push_key)
@@ -272,9 +337,14 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
         qd0 = bank.qd[start].at[6:].add(
             config.init_rate_noise * jax.random.normal(rate_key, (28,)))
         state = init(sim_config, sys, q0, qd0)
+        # The step of the push schedule the window starts at: with pushes in the lead-in,
+        # the schedule runs from the lead-in's start.
+        pushes_from = jnp.int32(0)
         if config.lead_in > 0:
-            state, steps = lead_in(params, lead_key, start, state)
+            state, steps = lead_in(params, lead_key, start, state, pushed_at)
             start = start + steps
+            if config.push_lead_in:
+                pushes_from = steps
         scale = jnp.float32(1.0)
         if config.slow_start_share > 0.0:
             key, slow_key = jax.random.split(key)
@@ -292,18 +362,7 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             key, z_key = jax.random.split(key)
             if config.push_share > 0.0:
                 key, impulse_key = jax.random.split(key)
-
-                def pushed(s):
-                    impulse_key_, link = impulse_key, 0
-                    if at_box_hits:  # pelvis runs draw what they drew before
-                        impulse_key_, link_key = jax.random.split(impulse_key)
-                        link = random_link(pushes, link_key)
-                    return push(sim_config, sys, s, random_impulse(pushes, impulse_key_), link)
-
-                # A branch, not a select: the windows run one after another (lax.map), so
-                # the push's mass-matrix solve (and the link's draw) is paid once per
-                # window, not every step.
-                state = jax.lax.cond(is_push(config, pushed_at, t), pushed, lambda s: s, state)
+                state = maybe_push(state, impulse_key, is_push(config, pushed_at, pushes_from + t))
             target = jax.tree.map(lambda x: x[t + 1], targets)
             state, info = track(sim_config, sys, model, params, norm, state, target, z_key)
             reached = target.links  # the reference frame this step should arrive at
@@ -312,9 +371,11 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             error = body_error(sim.pos, reached.pos)
             balance = balance_error(sim, reached)
             pose = pose_error(sim, reached)
-            loss = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
-                    + config.vel_weight * terms[2] + config.ang_weight * terms[3]
-                    + config.balance_weight * balance + config.pose_weight * pose)
+            tracking = (config.pos_weight * terms[0] + config.rot_weight * terms[1]
+                        + config.vel_weight * terms[2] + config.ang_weight * terms[3]
+                        + config.pose_weight * pose)
+            share = tracking_share(config, pushed_at, pushes_from + t)
+            loss = share * tracking + config.balance_weight * balance
             state, reset = demo_replay(config, sim_config, sys, state, error, q[t + 1],
                                        qd[t + 1])
             # Truncated back-propagation through time.
@@ -528,6 +589,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="push a pushed window again every N control steps (0: once)")
     parser.add_argument("--push-at", choices=("pelvis", "box_hits"), default=TrainConfig.push_at,
                         help="where pushes land: the pelvis, or links as often as boxes hit them")
+    parser.add_argument("--push-lead-in", action="store_true",
+                        help="push in the lead-in too, on the --push-every rhythm, so that "
+                             "windows start part-way through a recovery")
+    parser.add_argument("--push-scale", type=float, default=TrainConfig.push_scale,
+                        help="impulses this many times the evaluation's box hits")
+    parser.add_argument("--push-grace", type=int, default=TrainConfig.push_grace,
+                        help="control steps after each push over which the tracking terms "
+                             "ramp back up from 1 / (N + 1) (0: none)")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
                         help="contact-solver iterations per physics step (cost of gradients)")
@@ -564,7 +633,9 @@ def main(argv: list[str] | None = None) -> None:
                      clips=tuple(args.clips), clip_weights=tuple(args.clip_weights),
                      pin_feet=args.pin_feet, plans=args.plans,
                      plan_share=args.plan_share, push_share=args.push_share,
-                     push_every=args.push_every, push_at=args.push_at)
+                     push_every=args.push_every, push_at=args.push_at,
+                     push_lead_in=args.push_lead_in, push_scale=args.push_scale,
+                     push_grace=args.push_grace)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
