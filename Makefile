@@ -10,7 +10,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
-	train-locomotion-world-weight8 \
+	train-locomotion-world-weight8 train-locomotion-averaged \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -177,6 +177,25 @@ train-locomotion-world-weight8: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
 		--iterations 11100 --init-from runs/locomotion_walks_weighted/export \
 		--run-dir runs/locomotion_world_weight8 --export checkpoints/locomotion_world_weight8
+
+# The server's tracker since session 40: the mean of the weights of locomotion_world_weight8
+# and four continuations of it, 600 iterations each at weight 8: its own recipe, the walk
+# drawn three times as often, the pushes from the lead-in on, the pushes 1.25 times as hard
+# (docs/tracker.md, session 40). About 20 min a continuation pinned to one core.
+AVERAGED_RECIPE = $(LOWER_LR_RECIPE) --pos-weight 8 --iterations 11700 \
+	--init-from checkpoints/locomotion_world_weight8
+AVERAGED_RUNS = same walk3 lead_in scale
+train-locomotion-averaged: $(INSTALLED)
+	$(PY) -m core.skills.train $(AVERAGED_RECIPE) $(WALKS_WEIGHTED) \
+		--run-dir runs/averaged_same --export runs/averaged_same/export
+	$(PY) -m core.skills.train $(AVERAGED_RECIPE) --clip-weights 3 1 2 1 1 1.5 3 \
+		--run-dir runs/averaged_walk3 --export runs/averaged_walk3/export
+	$(PY) -m core.skills.train $(AVERAGED_RECIPE) $(WALKS_WEIGHTED) --push-lead-in \
+		--run-dir runs/averaged_lead_in --export runs/averaged_lead_in/export
+	$(PY) -m core.skills.train $(AVERAGED_RECIPE) $(WALKS_WEIGHTED) --push-scale 1.25 \
+		--run-dir runs/averaged_scale --export runs/averaged_scale/export
+	$(PY) -m core.skills.average --out checkpoints/locomotion_averaged \
+		checkpoints/locomotion_world_weight8 $(AVERAGED_RUNS:%=runs/averaged_%/export)
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

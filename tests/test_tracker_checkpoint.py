@@ -1,6 +1,7 @@
-"""The committed trackers: the server's (checkpoints/locomotion_world_weight8 since session
-39) keeps the simulated character on the walk clip for 2 s (mean body-position error under
-8 cm, no fall: the issue's fast test) and on a captured left turn for 10 s within 4 cm, and
+"""The committed trackers: the server's (checkpoints/locomotion_averaged since session 40)
+keeps the simulated character on the walk clip for 2 s (mean body-position error under 6
+cm, no fall: the issue's fast test asks 8 cm), on the walk and a captured left turn for 10 s
+within 4 cm, and
 stays up under thrown boxes 8.5 s on average over 5 runs on walker_forward
 (locomotion_pushed, benched, 7.6 s); locomotion_pushed follows the second right turn for 10
 s; the walk specialist keeps it on the walk with planted feet for 10 s, the locomotion
@@ -49,12 +50,14 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
-    """The issue's fast test: the server's tracker (session 39) follows the first 2 s of the
-    walk under 0.08 m (measured 0.078 m on one core, `bench.error_split --clips walk
-    --seconds 2`; locomotion_world_weight4 0.070 m, locomotion_world_weighted 0.100 m,
-    locomotion_lower_lr 0.152 m), its error growing from 0.064 m in the first second to
-    0.091 m in the second as the pelvis drifts from the clip's first frame."""
-    assert_walks(checkpoints / DEFAULT_DIR.name, library, FRAMES, 0.08)
+    """The issue's fast test, tighter: the server's tracker (session 40: the mean of
+    locomotion_world_weight8 and four continuations of it) follows the first 2 s of the walk
+    under 0.06 m, where the issue asks 0.08 m (measured 0.040 m on one core, `bench.
+    error_split --clips walk --seconds 2`: 0.052 m in the first second, 0.029 m in the
+    second; locomotion_world_weight8 0.078 m, the four continuations 0.057-0.066 m,
+    locomotion_world_weight4 0.070 m, locomotion_world_weighted 0.100 m, locomotion_lower_lr
+    0.152 m)."""
+    assert_walks(checkpoints / DEFAULT_DIR.name, library, FRAMES, 0.06)
 
 
 def test_world_weight4_tracker_follows_two_seconds_of_walking(checkpoints: Path,
@@ -96,7 +99,7 @@ def test_locomotion_tracker_tuned_as_captured_follows_a_captured_turn_for_ten_se
 
 @pytest.mark.parametrize(("name", "clip", "max_mean_error_m"),
                          [("locomotion_continued", "walk", 0.25),
-                          (DEFAULT_DIR.name, "walk", 0.08),
+                          (DEFAULT_DIR.name, "walk", 0.04),
                           (DEFAULT_DIR.name, "walker_turn_left1", 0.04)])
 def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_seconds(
         checkpoints: Path, library: MotionLibrary, name: str, clip: str,
@@ -106,8 +109,9 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1, within the
     issue's 0.04 m) as captured from their first frames, where every tracker before session
-    24 fell within 5 s (bench.tracker, sessions 30, 35, 37, 38 and 39: walk 0.199 / 0.116 /
-    0.055 / 0.081 / 0.050 m, walker_turn_left1 - / 0.120 / 0.078 / 0.027 / 0.024 m)."""
+    24 fell within 5 s (bench.tracker, sessions 30, 35, 37, 38, 39 and 40: walk 0.199 /
+    0.116 / 0.055 / 0.081 / 0.050 / 0.027 m, walker_turn_left1 - / 0.120 / 0.078 / 0.027 /
+    0.024 / 0.024 m), the server's since session 40 within the issue's 0.04 m on both."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, max_mean_error_m, None, clip)
@@ -128,11 +132,12 @@ def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                     library: MotionLibrary):
     """With the evaluation's boxes thrown every second, the server's tracker stays up on
     walker_forward 8.5 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
-    measured 8.92 s, 4 of 5 up the whole 10 s), where locomotion_world_weight4 stays up 8.67
+    measured 10.0 s, 5 of 5 up the whole 10 s), where locomotion_world_weight8 stays up 8.92
+    s (4 of 5), locomotion_world_weight4 8.67
     s (4 of 5; 8.91 s on session 38's machine), locomotion_world_weighted 9.57 s (4 of 5),
     locomotion_lower_lr 8.91 s (4 of 5), locomotion_all_pushed 10.0 s (5 of 5),
     locomotion_more_pushes 8.91 s (4 of 5), locomotion_pushed 7.61 s (2 of 5) and
-    locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31, 33-35 and 37-39).
+    locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31, 33-35 and 37-40).
     One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())

@@ -23,10 +23,11 @@ from core.skills.tracker import Normalizer
 # The server's tracker and every bench's default: the locomotion tracker trained with every
 # window pushed every second where the boxes land, then at a lower learning rate, then with
 # the world body positions weighted up (1, 2, 4, then 8, the walks' windows drawn twice as
-# often): the lowest errors on the walking clips and the fewest falls under thrown boxes
-# (docs/tracker.md, sessions 30-39). checkpoints/tracker is the all-clip recipe of `make
+# often), then averaged with four short continuations of itself (core/skills/average.py):
+# the lowest errors on the walking clips, as few falls under thrown boxes as any
+# (docs/tracker.md, sessions 30-40). checkpoints/tracker is the all-clip recipe of `make
 # train-tracker` (session 9).
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_world_weight8"
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_averaged"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
