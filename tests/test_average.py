@@ -47,6 +47,7 @@ def test_the_mean_of_weights_with_its_sources_and_time_on_record(tmp_path: Path)
     assert [entry["checkpoint"] for entry in info["averaged_from"]] == [str(base), str(one),
                                                                         str(two)]
     assert info["wall_seconds"] == pytest.approx(150.0)
+    assert info["iteration"] == 130  # the latest source's
     assert "final_metrics_last_50" not in info
     assert chain_seconds([load_json(one / "config.json")]) == pytest.approx(120.0)
     card = (tmp_path / "mean" / "card.md").read_text()

@@ -58,13 +58,16 @@ def average_checkpoints(sources: list[Path], out: Path) -> dict[str, Any]:
                 np.array_equal(tree["normalizer"][k], normalizer[k]) for k in normalizer):
             raise ValueError(f"{source}'s input normaliser differs from {sources[0]}'s")
     params = _mean_tree([tree["params"] for tree in tensors])
+    # The latest source's count: a run continued from the mean numbers on from there.
+    iteration = max(info["iteration"] for info in infos)
     save_tensors(out / "params.safetensors",
                  {"params": params, "normalizer": tensors[0]["normalizer"]},
-                 metadata={"iteration": str(max(info["iteration"] for info in infos))})
+                 metadata={"iteration": str(iteration)})
     averaged_from = [{"checkpoint": str(source), "iteration": info["iteration"],
                       "init_from": info.get("init_from"), "wall_seconds": info["wall_seconds"]}
                      for source, info in zip(sources, infos, strict=True)]
-    info = {**infos[0], "averaged_from": averaged_from, "wall_seconds": chain_seconds(infos)}
+    info = {**infos[0], "iteration": iteration, "averaged_from": averaged_from,
+            "wall_seconds": chain_seconds(infos)}
     info.pop("final_metrics_last_50", None)  # one source's training metrics, not the mean's
     save_json(out / "config.json", info)
     card = ["# Skill tracker checkpoint: the mean of several", "",
