@@ -49,11 +49,11 @@ def average_checkpoints(sources: list[Path], out: Path) -> dict[str, Any]:
         raise ValueError("averaging needs at least two checkpoints")
     infos = [load_json(source / "config.json") for source in sources]
     tensors = [load_tensors(source / "params.safetensors") for source in sources]
+    normalizer = tensors[0]["normalizer"]
     for source, info, tree in zip(sources[1:], infos[1:], tensors[1:], strict=True):
         for part in ("skill", "sim"):
             if info[part] != infos[0][part]:
                 raise ValueError(f"{source}'s {part} settings differ from {sources[0]}'s")
-        normalizer = tensors[0]["normalizer"]
         if set(tree["normalizer"]) != set(normalizer) or not all(
                 np.array_equal(tree["normalizer"][k], normalizer[k]) for k in normalizer):
             raise ValueError(f"{source}'s input normaliser differs from {sources[0]}'s")
@@ -61,7 +61,7 @@ def average_checkpoints(sources: list[Path], out: Path) -> dict[str, Any]:
     # The latest source's count: a run continued from the mean numbers on from there.
     iteration = max(info["iteration"] for info in infos)
     save_tensors(out / "params.safetensors",
-                 {"params": params, "normalizer": tensors[0]["normalizer"]},
+                 {"params": params, "normalizer": normalizer},
                  metadata={"iteration": str(iteration)})
     averaged_from = [{"checkpoint": str(source), "iteration": info["iteration"],
                       "init_from": info.get("init_from"), "wall_seconds": info["wall_seconds"]}

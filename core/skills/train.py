@@ -291,13 +291,22 @@ def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
     return jnp.where(pushed, step, -1)
 
 
+def steps_since_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array
+                     ) -> tuple[jax.Array, jax.Array]:
+    """(since, pushed): at control step `t` of a window first pushed at `pushed_at` (-1:
+    never), the steps since its latest push (pushes every `config.push_every` steps after
+    the first; 0: the first only), and whether any push has come yet."""
+    since = t - pushed_at
+    if config.push_every > 0:
+        since = since % config.push_every
+    return since, (pushed_at >= 0) & (t >= pushed_at)
+
+
 def is_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
     """Whether control step `t` of a window first pushed at `pushed_at` (-1: never) pushes:
     the first push, then one every `config.push_every` steps (0: the first only)."""
-    if config.push_every <= 0:
-        return t == pushed_at
-    since = t - pushed_at
-    return (pushed_at >= 0) & (since >= 0) & (since % config.push_every == 0)
+    since, pushed = steps_since_push(config, pushed_at, t)
+    return pushed & (since == 0)
 
 
 def tracking_share(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
@@ -306,11 +315,9 @@ def tracking_share(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> j
     `since` steps back, 1 elsewhere and with no grace."""
     if config.push_grace <= 0:
         return jnp.float32(1.0)
-    since = t - pushed_at
-    if config.push_every > 0:
-        since = since % config.push_every
-    recovering = (pushed_at >= 0) & (t >= pushed_at) & (since < config.push_grace)
-    return jnp.where(recovering, (since + 1) / (config.push_grace + 1), 1.0)
+    since, pushed = steps_since_push(config, pushed_at, t)
+    return jnp.where(pushed & (since < config.push_grace),
+                     (since + 1) / (config.push_grace + 1), 1.0)
 
 
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
