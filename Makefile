@@ -10,7 +10,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
-	train-locomotion-world-weight8 train-locomotion-averaged \
+	train-locomotion-world-weight8 train-locomotion-averaged govern-locomotion \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -196,6 +196,12 @@ train-locomotion-averaged: $(INSTALLED)
 		--run-dir runs/averaged_scale --export runs/averaged_scale/export
 	$(PY) -m core.skills.average --out checkpoints/locomotion_averaged \
 		checkpoints/locomotion_world_weight8 $(AVERAGED_RUNS:%=runs/averaged_%/export)
+
+# The server's tracker since session 41: locomotion_averaged's weights with the reference
+# governor at 5 cm (core/skills/governor.py, docs/tracker.md session 41). Trains nothing.
+govern-locomotion: $(INSTALLED)
+	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_governed \
+		checkpoints/locomotion_averaged
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

@@ -25,9 +25,11 @@ from core.skills.tracker import Normalizer
 # the world body positions weighted up (1, 2, 4, then 8, the walks' windows drawn twice as
 # often), then averaged with four short continuations of itself (core/skills/average.py):
 # the lowest errors on the walking clips, as few falls under thrown boxes as any
-# (docs/tracker.md, sessions 30-40). checkpoints/tracker is the all-clip recipe of `make
-# train-tracker` (session 9).
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_averaged"
+# (docs/tracker.md, sessions 30-40), and since session 41 with the target governed to within
+# 5 cm of the body (core/skills/governor.py): half the falls under thrown boxes on the
+# walking clips. checkpoints/tracker is the all-clip recipe of `make train-tracker`
+# (session 9).
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_governed"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
@@ -102,7 +104,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "push_scale": "--push-scale", "push_grace": "--push-grace"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
-               "residual_on_feedforward": "--residual-on-feedforward"}
+               "residual_on_feedforward": "--residual-on-feedforward",
+               "target_reach_m": "--target-reach"}
 SIM_FLAGS = {"substeps": "--substeps", "solver_iterations": "--solver-iterations",
              "limit_total_torque": "--limit-total-torque"}
 
@@ -258,4 +261,6 @@ def _network_line(skill: dict) -> str:
             f"{skill['kl_weight']}, PD target offsets up to {skill['action_scale']:g} rad on "
             f"{base}" + (", plus the hip and ankle balance feedback of core/skills/balance.py"
                          f" (against the reference of frame {instant})"
-                         if skill.get("balance_feedback") else ""))
+                         if skill.get("balance_feedback") else "")
+            + (f"; the target governed to within {skill['target_reach_m']:g} m of the body "
+               "(core/skills/governor.py)" if skill.get("target_reach_m") is not None else ""))

@@ -43,6 +43,10 @@ class SkillConfig:
     # current angles (not in the paper): the untrained network is then the hand-written
     # controller (which the warm start otherwise imitates, clipped to action_scale).
     residual_on_feedforward: bool = False
+    # [m] the reference governor (core/skills/governor.py, not in the paper): a target whose
+    # pelvis is farther than this from the simulated one, horizontally, is moved towards the
+    # body until it is this far. None: off (every checkpoint before session 41).
+    target_reach_m: float | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

@@ -27,6 +27,7 @@ from core.sim.simulator import (
     link_velocities,
 )
 from core.skills.balance import balance_feedback
+from core.skills.governor import governed_target
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import LinkState, observe
 
@@ -106,9 +107,12 @@ def normalized_inputs(norm: Normalizer, sim: LinkState, target: TrackTarget, q: 
 def policy(model: SkillCVAE, params: Any, norm: Normalizer, state: Any, target: TrackTarget,
            key: jax.Array | None) -> StepInfo:
     """PD targets for tracking `target` from `state`; z is sampled when `key` is given,
-    the posterior mean otherwise."""
+    the posterior mean otherwise. With `SkillConfig.target_reach_m` the target is governed
+    first (core/skills/governor.py)."""
     q, qd = humanoid_q(state), humanoid_qd(state)
     sim = sim_link_state(state)
+    if model.config.target_reach_m is not None:
+        target = governed_target(target, sim.pos[0], model.config.target_reach_m)
     sim_in, target_in = normalized_inputs(norm, sim, target, q, qd)
     mean, log_var = model.apply(params, sim_in, target_in, method=SkillCVAE.encode)
     z = mean if key is None else reparameterize(key, mean, log_var)

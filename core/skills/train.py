@@ -621,6 +621,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--residual-on-feedforward", action="store_true",
                         help="decoder offsets on the target's PD feed-forward instead of on "
                              "the current angles (no warm start then: a zero decoder is it)")
+    parser.add_argument("--target-reach", type=float, default=SkillConfig.target_reach_m,
+                        help="[m] govern the target to within this of the body, horizontally "
+                             "(core/skills/governor.py; default: off)")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this exported checkpoint (e.g. to continue "
                              "the committed one)")
@@ -646,7 +649,8 @@ def main(argv: list[str] | None = None) -> None:
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
-                    residual_on_feedforward=args.residual_on_feedforward)
+                    residual_on_feedforward=args.residual_on_feedforward,
+                    target_reach_m=args.target_reach)
     sim_config = replace(SimConfig(), substeps=args.substeps,
                          solver_iterations=args.solver_iterations,
                          limit_total_torque=args.limit_total_torque)
