@@ -10,9 +10,12 @@ the link whose origin is nearest the box's centre (a box at the pelvis's height 
 hip, the thigh's origin, than the pelvis's origin), with the box's change of momentum in
 that step and its height above the pelvis (hits on a fallen character are counted too).
 Prints, per link with both sides pooled, how many hits, how many were followed by a fall
-within `FALL_WINDOW_S`, the median impulse and height; with --json the last line is
-{"hits": [...], "per_link": {...}, "weights": {link: share}} (what
-`core.sim.perturbation.BOX_HIT_LINKS` was set from, docs/tracker.md session 32).
+within `FALL_WINDOW_S`, the median impulse and height; then, per run that fell, how the fall
+came (`fall_story`: when the body went astray of the reference for good, the last hit before
+that, the lowest a foot's origin went, and the steps at which the floor threw the pelvis
+up). With --json the last line is {"hits": [...], "per_link": {...}, "weights": {link:
+share}, "falls": [...]} (the weights are what `core.sim.perturbation.BOX_HIT_LINKS` was set
+from, docs/tracker.md session 32; the falls' stories are session 41's).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from core.character.mjcf import PROJECTILE_MASS
 from core.character.skeleton import SKELETON
 from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.library import load_library
-from core.sim.falls import has_fallen
+from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import PerturbationConfig
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import EVAL_SECONDS, make_rollout, reference
@@ -41,6 +44,12 @@ NEAR_M = 0.45  # [m] the box's centre is this close to some link origin at a hit
 OFF_FLOOR_M = 0.3  # [m] and this high (a bounce on the floor is not a hit)
 FALL_WINDOW_S = 1.5  # [s] a fall this soon after a hit is counted as following it
 BASE_CLIPS = ("walk", "walker_forward", "walker_turn_left0", "walker_turn_right1")
+ASTRAY_M = 0.1  # [m] a body error above this, held until the fall, is astray for good
+# [m/s] the pelvis's upward velocity rising this much in one control step is a throw by the
+# floor (a walking pelvis's changes by at most 0.7 m/s; a foot sunk into the floor is pushed
+# out hard, docs/tracker.md session 41)
+LAUNCH_M_S = 2.0
+FEET = (SKELETON.index("left_foot"), SKELETON.index("right_foot"))
 
 
 def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: int
@@ -59,6 +68,24 @@ def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: in
         hits.append((t, int(np.argmin(distance)), float(PROJECTILE_MASS * jump[t - 1]),
                      float(box[t, 2] - pos[t, 0, 2])))
     return hits
+
+
+def fall_story(pos: np.ndarray, error: np.ndarray, fall: int, hit_steps: list[int],
+               control_hz: float) -> dict[str, float | list[float] | None]:
+    """How a run fell at step `fall`, from its link positions (T, 13, 3) [m], body errors
+    (T,) [m] and hit steps: `astray_s` the start of the stretch of errors above `ASTRAY_M`
+    that ends in the fall, `last_hit_s` the latest hit by then (None if none),
+    `lowest_foot_m` the lowest a foot's origin went before the fall (it stands at 0.05 m),
+    `launches_s` the steps before the fall at which the pelvis was thrown up (all [s])."""
+    below = np.flatnonzero(error[:fall] <= ASTRAY_M)
+    astray = int(below[-1]) + 1 if len(below) else 0
+    hits = [t for t in hit_steps if t <= astray]
+    vertical = np.diff(pos[: fall + 1, 0, 2]) * control_hz  # into step t + 1 [m/s]
+    launches = np.flatnonzero(np.diff(vertical) > LAUNCH_M_S) + 2
+    return {"fall_s": fall / control_hz, "astray_s": astray / control_hz,
+            "last_hit_s": hits[-1] / control_hz if hits else None,
+            "lowest_foot_m": float(pos[: fall + 1, list(FEET), 2].min()),
+            "launches_s": [float(t / control_hz) for t in launches]}
 
 
 def side_pooled(link: int) -> str:
@@ -82,17 +109,23 @@ def main() -> None:
     fall_window = round(FALL_WINDOW_S * tracker.sim_config.control_hz)
     library = load_library()
     frames = round(EVAL_SECONDS * tracker.sim_config.control_hz) + 1
-    hits = []
+    hits, falls = [], []
     for clip, seed in tqdm([(c, 1000 + k) for c in args.clips for k in range(args.runs)],
                            desc="runs with boxes"):
         (q, qd, ref), _ = reference(library, clip, frames)
         pos, box, box_vel = map(np.asarray, rollout(q[0], qd[0], ref, jax.random.PRNGKey(seed)))
-        fallen = np.asarray(has_fallen(pos, np.asarray(ref.links.pos[1:])))
+        ref_pos = np.asarray(ref.links.pos[1:])
+        fallen = np.asarray(has_fallen(pos, ref_pos))
         fall = int(np.argmax(fallen)) if fallen.any() else None
-        for t, link, impulse, height in first_hits(pos, box, box_vel, period):
+        run_hits = first_hits(pos, box, box_vel, period)
+        for t, link, impulse, height in run_hits:
             hits.append({"clip": clip, "seed": seed, "step": t, "link": SKELETON.names[link],
                          "impulse_n_s": impulse, "height_m": height,
                          "fall_follows": fall is not None and t <= fall < t + fall_window})
+        if fall is not None:
+            story = fall_story(pos, body_error(pos, ref_pos), fall,
+                               [t for t, *_ in run_hits], tracker.sim_config.control_hz)
+            falls.append({"clip": clip, "seed": seed, **story})
     groups = defaultdict(list)
     for hit in hits:
         groups[side_pooled(SKELETON.names.index(hit["link"]))].append(hit)
@@ -107,11 +140,19 @@ def main() -> None:
         print(f"{name:10s} hits {row['hits']:3d}  falls within {FALL_WINDOW_S:g} s "
               f"{row['falls_following']:3d}  impulse {row['median_impulse_n_s']:.1f} N s  "
               f"height above the pelvis {row['median_height_m']:+.2f} m")
+    for run in falls:
+        hit = "none" if run["last_hit_s"] is None else f"{run['last_hit_s']:.2f} s"
+        throws = ", ".join(f"{t:.2f}" for t in run["launches_s"])
+        print(f"{run['clip']:20s} seed {run['seed']}: fell at {run['fall_s']:.2f} s, astray "
+              f"from {run['astray_s']:.2f} s (last hit {hit}), lowest foot "
+              f"{run['lowest_foot_m']:+.3f} m, "
+              + (f"thrown up at {throws} s" if throws else "never thrown up"))
     if args.json:
         weights = {name: len(group) / len(hits) for name, group in groups.items()}
         print(json.dumps({"hits": hits, "per_link": per_link, "weights": weights,
                           "tracker": str(args.tracker), "clips": args.clips,
-                          "runs": args.runs, "bench_seconds": time.perf_counter() - start}))
+                          "runs": args.runs, "falls": falls,
+                          "bench_seconds": time.perf_counter() - start}))
 
 
 if __name__ == "__main__":

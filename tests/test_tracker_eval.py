@@ -97,6 +97,31 @@ def test_a_box_hit_is_the_first_velocity_jump_near_a_link_after_each_throw():
     assert height == pytest.approx(0.1)
 
 
+def test_a_falls_story_dates_the_stray_the_hit_before_it_and_the_floors_throw():
+    """bench.box_hits.fall_story: astray from the first step of the last stretch above
+    0.1 m that runs into the fall (not an earlier stretch the body came back from), the
+    latest hit by then, the lowest foot, and the step at which the pelvis's upward velocity
+    jumps by more than 2 m/s (a steady climb is no throw)."""
+    from bench.box_hits import FEET, fall_story
+
+    steps = 90
+    pos = np.zeros((steps, 13, 3))
+    pos[:, :, 2] = 0.9
+    pos[:, list(FEET), 2] = 0.05
+    pos[40, FEET[1], 2] = -0.06  # a foot sunk 11 cm
+    pos[41:, 0, 2] = 0.9 + 0.1 * np.arange(1, steps - 40)  # thrown up at 3 m/s from step 41
+    error = np.full(steps, 0.05)
+    error[10:20] = 0.2  # astray and back
+    error[30:] = 0.3  # astray for good from step 30
+    story = fall_story(pos, error, 80, [5, 25, 35], 30.0)
+    assert story["astray_s"] == pytest.approx(1.0)
+    assert story["last_hit_s"] == pytest.approx(25 / 30)
+    assert story["lowest_foot_m"] == pytest.approx(-0.06)
+    assert story["launches_s"] == [pytest.approx(41 / 30)]
+    assert story["fall_s"] == pytest.approx(80 / 30)
+    assert fall_story(pos, error, 80, [35], 30.0)["last_hit_s"] is None
+
+
 def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
         library: MotionLibrary, checkpoints: Path):
     from bench.slow_starts import phase_starts, slowed_references, track_slowed
