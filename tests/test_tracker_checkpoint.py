@@ -1,16 +1,15 @@
-"""The committed trackers: the server's (checkpoints/locomotion_averaged since session 40)
-keeps the simulated character on the walk clip for 2 s (mean body-position error under 6
-cm, no fall: the issue's fast test asks 8 cm), on the walk and a captured left turn for 10 s
-within 4 cm, and
-stays up under thrown boxes 8.5 s on average over 5 runs on walker_forward
-(locomotion_pushed, benched, 7.6 s); locomotion_pushed follows the second right turn for 10
-s; the walk specialist keeps it on the walk with planted feet for 10 s, the locomotion
-tracker on walker_forward, the locomotion tracker tuned on the clips as captured on a
-captured turn, the server's tracker before session 31 on the walk, and the one trained with
-pushes every second on the walk, closer; the server's in session 33 follows walker_forward
-closer than the server's in session 34, the server's in sessions 35-36
-(locomotion_lower_lr) closer than the one before it, and the server's in session 37
-(locomotion_world_weighted) the walk closer than that; the server's in session 38
+"""The committed trackers: the server's (checkpoints/locomotion_governed since session 41,
+locomotion_averaged's weights governed) keeps the simulated character on the walk clip for 2
+s (mean body-position error under 6 cm, no fall: the issue's fast test asks 8 cm), on the
+walk and a captured left turn for 10 s within 4 cm, and stays up under thrown boxes 8.0 s on
+average over 10 runs on the walk and 8.5 s over 5 on walker_forward; locomotion_pushed
+follows the second right turn for 10 s; the walk specialist keeps it on the walk with
+planted feet for 10 s, the locomotion tracker on walker_forward, the locomotion tracker
+tuned on the clips as captured on a captured turn, the server's tracker before session 31 on
+the walk, and the one trained with pushes every second on the walk, closer; the server's in
+session 33 follows walker_forward closer than the server's in session 34, the server's in
+sessions 35-36 (locomotion_lower_lr) closer than the one before it, and the server's in
+session 37 (locomotion_world_weighted) the walk closer than that; the server's in session 38
 (locomotion_world_weight4) passes the fast test too."""
 
 from __future__ import annotations
@@ -50,11 +49,12 @@ def assert_walks(directory: Path, library: MotionLibrary, frames: int, max_mean_
 
 def test_servers_tracker_follows_two_seconds_of_walking(checkpoints: Path,
                                                         library: MotionLibrary):
-    """The issue's fast test, tighter: the server's tracker (session 40: the mean of
-    locomotion_world_weight8 and four continuations of it) follows the first 2 s of the walk
-    under 0.06 m, where the issue asks 0.08 m (measured 0.040 m on one core, `bench.
-    error_split --clips walk --seconds 2`: 0.052 m in the first second, 0.029 m in the
-    second; locomotion_world_weight8 0.078 m, the four continuations 0.057-0.066 m,
+    """The issue's fast test, tighter: the server's tracker (session 41: the mean of
+    locomotion_world_weight8 and four continuations of it, governed to within 5 cm) follows
+    the first 2 s of the walk under 0.06 m, where the issue asks 0.08 m (measured 0.042 m on
+    one core, `bench.error_split --clips walk --seconds 2`; ungoverned, locomotion_averaged,
+    0.040 m: 0.052 m in the first second, 0.029 m in the second; locomotion_world_weight8
+    0.078 m, the four continuations 0.057-0.066 m,
     locomotion_world_weight4 0.070 m, locomotion_world_weighted 0.100 m, locomotion_lower_lr
     0.152 m)."""
     assert_walks(checkpoints / DEFAULT_DIR.name, library, FRAMES, 0.06)
@@ -109,9 +109,10 @@ def test_trackers_at_eight_solver_iterations_follow_captured_locomotion_for_ten_
     server's tracker in sessions 25-30) and the server's tracker trained from it keep the
     character up for 10 s of the walk (and the server's of walker_turn_left1, within the
     issue's 0.04 m) as captured from their first frames, where every tracker before session
-    24 fell within 5 s (bench.tracker, sessions 30, 35, 37, 38, 39 and 40: walk 0.199 /
-    0.116 / 0.055 / 0.081 / 0.050 / 0.027 m, walker_turn_left1 - / 0.120 / 0.078 / 0.027 /
-    0.024 / 0.024 m), the server's since session 40 within the issue's 0.04 m on both."""
+    24 fell within 5 s (bench.tracker, sessions 30, 35, 37, 38, 39, 40 and 41: walk 0.199 /
+    0.116 / 0.055 / 0.081 / 0.050 / 0.027 / 0.032 m, walker_turn_left1 - / 0.120 / 0.078 /
+    0.027 / 0.024 / 0.024 / 0.024 m), the server's since session 40 within the issue's 0.04
+    m on both."""
     directory = checkpoints / name
     assert load_tracker(directory).sim_config.solver_iterations == 8
     assert_walks(directory, library, 301, max_mean_error_m, None, clip)
@@ -130,21 +131,23 @@ def test_pushed_tracker_follows_the_second_right_turn_for_ten_seconds(
 
 def test_servers_tracker_stays_up_under_thrown_boxes(checkpoints: Path,
                                                     library: MotionLibrary):
-    """With the evaluation's boxes thrown every second, the server's tracker stays up on
-    walker_forward 8.5 s on average over bench.tracker's first 5 runs (seeds 1000-1004;
-    measured 10.0 s, 5 of 5 up the whole 10 s), where locomotion_world_weight8 stays up 8.92
-    s (4 of 5), locomotion_world_weight4 8.67
-    s (4 of 5; 8.91 s on session 38's machine), locomotion_world_weighted 9.57 s (4 of 5),
-    locomotion_lower_lr 8.91 s (4 of 5), locomotion_all_pushed 10.0 s (5 of 5),
-    locomotion_more_pushes 8.91 s (4 of 5), locomotion_pushed 7.61 s (2 of 5) and
-    locomotion_continued 5.17 s (1 of 5; bench.tracker, sessions 31, 33-35 and 37-40).
-    One tracker only: each compiles its perturbed rollout anew, and two cost 140 s."""
+    """With the evaluation's boxes thrown every second, the server's tracker (session 41:
+    locomotion_averaged governed to within 5 cm of the body) stays up on the walk 8.0 s on
+    average over bench.tracker's first 10 runs (seeds 1000-1009; measured 8.67 s, 2 of 10
+    falling), where locomotion_averaged, the same weights ungoverned, stays up 5.87 s (7 of
+    10 falling; `bench.box_hits --clips walk`, session 41), and on walker_forward 8.5 s over
+    the first 5 (measured 10.0 s; locomotion_world_weight8 8.92 s, locomotion_world_weight4
+    8.67 s, locomotion_world_weighted 9.57 s, locomotion_lower_lr 8.91 s,
+    locomotion_all_pushed 10.0 s, locomotion_more_pushes 8.91 s, locomotion_pushed 7.61 s,
+    locomotion_continued 5.17 s; bench.tracker, sessions 31, 33-35 and 37-40). One tracker
+    only: each compiles its perturbed rollout anew (70 s)."""
     evaluator = ClipEvaluator(load_tracker(checkpoints / DEFAULT_DIR.name),
                               PerturbationConfig())
-    runs = [evaluator.run(library, "walker_forward", seed=1000 + k) for k in range(5)]
-    assert all(np.isfinite(r["mean_error_m"]) for r in runs)
-    up = [time_up(r) for r in runs]  # [s]
-    assert np.mean(up) > 8.5, up
+    for clip, runs, bound in (("walk", 10, 8.0), ("walker_forward", 5, 8.5)):
+        results = [evaluator.run(library, clip, seed=1000 + k) for k in range(runs)]
+        assert all(np.isfinite(r["mean_error_m"]) for r in results)
+        up = [time_up(r) for r in results]  # [s]
+        assert np.mean(up) > bound, (clip, up)
 
 
 def test_tracker_with_three_quarters_pushed_follows_walker_forward_closer(
