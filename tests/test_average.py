@@ -10,7 +10,7 @@ import pytest
 
 from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.skills.average import average_checkpoints, chain_seconds, main
-from core.skills.checkpoint import DEFAULT_DIR, load_tracker
+from core.skills.checkpoint import DEFAULT_DIR, _start_line, load_tracker
 
 SKILL = {"hidden": [2], "latent": 1}
 SIM = {"substeps": 8}
@@ -52,6 +52,10 @@ def test_the_mean_of_weights_with_its_sources_and_time_on_record(tmp_path: Path)
     assert chain_seconds([load_json(one / "config.json")]) == pytest.approx(120.0)
     card = (tmp_path / "mean" / "card.md").read_text()
     assert f"core.skills.average --out {tmp_path / 'mean'} {base} {one} {two}" in card
+    # A run continued from the mean names, on its card, how the mean was made.
+    started = _start_line({"init_from": str(tmp_path / "mean"), "skill": {}})
+    assert f"itself made by `.venv/bin/python -m core.skills.average --out {tmp_path / 'mean'} "\
+        f"{base} {one} {two}`" in started
 
 
 def test_sources_that_are_not_one_network_are_refused(tmp_path: Path):

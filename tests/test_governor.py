@@ -12,7 +12,7 @@ import pytest
 
 from core.checkpoint import load_json, load_tensors
 from core.sim.simulator import humanoid_state, load_system
-from core.skills.checkpoint import DEFAULT_DIR, command_flags, load_tracker
+from core.skills.checkpoint import DEFAULT_DIR, _start_line, command_flags, load_tracker
 from core.skills.evaluate import reference
 from core.skills.governor import governed_checkpoint, governed_target, main
 from core.skills.model import SkillCVAE
@@ -97,7 +97,8 @@ def test_a_governed_copy_of_a_checkpoint_loads_with_the_reach_and_the_same_weigh
         tmp_path: Path):
     """`python -m core.skills.governor` copies the weights, sets the reach in the skill
     settings, names its source and the command in its card; the card's command line of a
-    training run continued from it names --target-reach; a negative reach is refused."""
+    training run continued from it names --target-reach, and its start line the governor's
+    command; a negative reach is refused."""
     out = tmp_path / "governed"
     main(["--reach", "0.05", "--out", str(out), str(DEFAULT_DIR)])
     loaded = load_tracker(out)
@@ -108,5 +109,9 @@ def test_a_governed_copy_of_a_checkpoint_loads_with_the_reach_and_the_same_weigh
     jax.tree.map(np.testing.assert_array_equal, copied, source)
     assert f"--reach 0.05 --out {out} {DEFAULT_DIR}" in (out / "card.md").read_text()
     assert "--target-reach 0.05" in command_flags(load_json(out / "config.json"))
+    # A run continued from the copy names, on its card, how the copy was made.
+    started = _start_line({"init_from": str(out), "skill": {}})
+    assert f"itself made by `.venv/bin/python -m core.skills.governor --reach 0.05 --out {out} "\
+        f"{DEFAULT_DIR}`" in started
     with pytest.raises(ValueError, match="negative"):
         governed_checkpoint(DEFAULT_DIR, tmp_path / "bad", -0.1)

@@ -205,9 +205,7 @@ def _start_line(progress: dict) -> str:
         base = Path(progress["init_from"]) / "config.json"
         made = ""
         if base.exists():
-            info = load_json(base)
-            made = (f", itself made by `.venv/bin/python -m core.skills.train --iterations "
-                    f"{info['iteration']}{command_flags(info)} --export {progress['init_from']}`")
+            made = _made_by(load_json(base), progress["init_from"])
         return f"- Started from the checkpoint {progress['init_from']}{made}"
     if progress["skill"].get("residual_on_feedforward"):
         return ("- No warm start: with offsets on the PD feed-forward, the fresh network is "
@@ -215,6 +213,22 @@ def _start_line(progress: dict) -> str:
     return (f"- Warm start (core/skills/warm_start.py): "
             f"{progress['train'].get('warm_start_steps', 0)} supervised steps, final RMS "
             f"offset error {progress.get('warm_start_error_rad')} rad")
+
+
+def _made_by(info: dict, directory: str) -> str:
+    """", itself made by ..." for the checkpoint in `directory` whose config.json is `info`:
+    a training run, a governed copy (core/skills/governor.py) or a mean (core/skills/
+    average.py), each of which writes its own record."""
+    if "governed_from" in info:
+        return (f", itself made by `.venv/bin/python -m core.skills.governor --reach "
+                f"{info['skill']['target_reach_m']:g} --out {directory} "
+                f"{info['governed_from']}`")
+    if "averaged_from" in info:
+        sources = " ".join(entry["checkpoint"] for entry in info["averaged_from"])
+        return (f", itself made by `.venv/bin/python -m core.skills.average --out {directory} "
+                f"{sources}`")
+    return (f", itself made by `.venv/bin/python -m core.skills.train --iterations "
+            f"{info['iteration']}{command_flags(info)} --export {directory}`")
 
 
 def _data_line(progress: dict) -> str:
