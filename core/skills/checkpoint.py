@@ -26,7 +26,7 @@ from core.skills.tracker import Normalizer
 # often), then averaged with four short continuations of itself (core/skills/average.py):
 # the lowest errors on the walking clips, as few falls under thrown boxes as any
 # (docs/tracker.md, sessions 30-40), and since session 41 with the target governed to within
-# 5 cm of the body (core/skills/governor.py): half the falls under thrown boxes on the
+# 5 cm of the body (core/skills/governor.py): a third fewer falls under thrown boxes on the
 # walking clips. checkpoints/tracker is the all-clip recipe of `make train-tracker`
 # (session 9).
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_governed"
