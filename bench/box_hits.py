@@ -46,8 +46,7 @@ FALL_WINDOW_S = 1.5  # [s] a fall this soon after a hit is counted as following 
 BASE_CLIPS = ("walk", "walker_forward", "walker_turn_left0", "walker_turn_right1")
 ASTRAY_M = 0.1  # [m] a body error above this, held until the fall, is astray for good
 # [m/s] the pelvis's upward velocity rising this much in one control step is a throw by the
-# floor (a walking pelvis's changes by at most 0.7 m/s; a foot sunk into the floor is pushed
-# out hard, docs/tracker.md session 41)
+# floor: a foot sunk into the floor pushed out hard (docs/physics.md, session 41)
 LAUNCH_M_S = 2.0
 FEET = (SKELETON.index("left_foot"), SKELETON.index("right_foot"))
 

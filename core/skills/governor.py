@@ -2,17 +2,17 @@
 
     .venv/bin/python -m core.skills.governor --reach 0.05 --out DIR SOURCE
 
-After a box hits the walking character its pelvis ends up 0.2-0.3 m from the reference's
-within half a second. A tracker trained with the world body positions weighted high then
-tries to close that gap at the reference's own pace on top of walking, and it is that
-catch-up, seconds after the hit, that it falls in (docs/tracker.md, session 41). The
-governor (a term from control: a filter that keeps a loop's set-point within what the loop
-can follow) moves both frames of the target, t and t + 1, horizontally towards the
-simulated pelvis until their pelvises are at most `reach` apart. Within the reach nothing
-changes, so following the reference undisturbed is as before; beyond it the tracker is
-asked for at most that much correction at each step, and it walks the gap back over time
-instead of lunging for it. Heights, rotations, velocities and joint angles are never
-changed, and the tracking error is still measured against the reference itself.
+After a box hits the walking character its body error passes 0.1 m within about 0.3 s, and
+when it falls it falls seconds later, not at the hit (`bench.box_hits`, docs/tracker.md
+session 41): a tracker trained with the world body positions weighted high is asked to close
+the whole gap to where the reference walks on, on top of walking. The governor (a term from
+control: a filter that keeps a loop's set-point within what the loop can follow) moves both
+frames of the target, t and t + 1, horizontally towards the simulated pelvis until their
+pelvises are at most `reach` apart. Within the reach nothing changes, so following the
+reference undisturbed is as before; beyond it the tracker is asked for at most that much
+correction at each step, and it walks the gap back over time instead of lunging for it.
+Heights, rotations, velocities and joint angles are never changed, and the tracking error is
+still measured against the reference itself.
 
 `SkillConfig.target_reach_m` turns it on for every consumer of a checkpoint (evaluation,
 actor, server, training); `main` writes a copy of a checkpoint with it set.
