@@ -74,7 +74,9 @@ def test_the_policy_is_unchanged_within_the_reach_and_changed_beyond_it(library)
     (q, qd, ref), _ = reference(library, "walk", 3)
     target = jax.tree.map(lambda x: x[1], ref)
     sim = load_system(tracker.sim_config)
-    state = humanoid_state(tracker.sim_config, sim, q[0], qd[0])
+    # Compiled: Brax's init run op by op takes 27 s, compiled 6 s.
+    state = jax.jit(lambda q0, qd0: humanoid_state(tracker.sim_config, sim, q0, qd0))(
+        q[0], qd[0])
 
     def act(reach, carry):
         model = SkillCVAE(replace(tracker.skill_config, target_reach_m=reach))
