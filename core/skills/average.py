@@ -41,6 +41,12 @@ def chain_seconds(infos: list[dict[str, Any]]) -> float:
     return shared + sum(max(0.0, info["wall_seconds"] - shared) for info in infos)
 
 
+def average_command(out: Path | str, sources: list[Path] | list[str]) -> str:
+    """The command line that writes the mean `out` of `sources` (cards quote it)."""
+    return (f".venv/bin/python -m core.skills.average --out {out} "
+            + " ".join(str(source) for source in sources))
+
+
 def average_checkpoints(sources: list[Path], out: Path) -> dict[str, Any]:
     """Write the mean of the `sources`' weights to `out` as a checkpoint directory; returns
     its config.json. Raises ValueError when the sources differ in network, simulation or
@@ -76,10 +82,10 @@ def average_checkpoints(sources: list[Path], out: Path) -> dict[str, Any]:
             "normaliser:", ""]
     card += [f"- `{entry['checkpoint']}` (iteration {entry['iteration']}, started from "
              f"{entry['init_from']})" for entry in averaged_from]
-    card += ["", f"- Command: `.venv/bin/python -m core.skills.average --out {out} "
-             + " ".join(str(source) for source in sources) + "`",
+    card += ["", f"- Command: `{average_command(out, sources)}`",
              f"- Optimiser time of the sources together: {info['wall_seconds'] / 3600:.2f} h "
              "(their shared history once, plus each one's own continuation)",
+             f"- Data: motion library hash {info.get('library_hash')} (the first source's)",
              "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`)."]
     (out / "card.md").write_text("\n".join(card) + "\n")
     return info

@@ -17,6 +17,8 @@ import numpy as np
 
 from core.checkpoint import load_json, load_tensors, save_json, save_tensors
 from core.sim.simulator import SimConfig
+from core.skills.average import average_command
+from core.skills.governor import governor_command
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
 
@@ -220,13 +222,12 @@ def _made_by(info: dict, directory: str) -> str:
     a training run, a governed copy (core/skills/governor.py) or a mean (core/skills/
     average.py), each of which writes its own record."""
     if "governed_from" in info:
-        return (f", itself made by `.venv/bin/python -m core.skills.governor --reach "
-                f"{info['skill']['target_reach_m']:g} --out {directory} "
-                f"{info['governed_from']}`")
+        command = governor_command(info["skill"]["target_reach_m"], directory,
+                                   info["governed_from"])
+        return f", itself made by `{command}`"
     if "averaged_from" in info:
-        sources = " ".join(entry["checkpoint"] for entry in info["averaged_from"])
-        return (f", itself made by `.venv/bin/python -m core.skills.average --out {directory} "
-                f"{sources}`")
+        sources = [entry["checkpoint"] for entry in info["averaged_from"]]
+        return f", itself made by `{average_command(directory, sources)}`"
     return (f", itself made by `.venv/bin/python -m core.skills.train --iterations "
             f"{info['iteration']}{command_flags(info)} --export {directory}`")
 

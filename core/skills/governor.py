@@ -49,6 +49,11 @@ def governed_target(target: Any, sim_pelvis: jax.Array, reach_m: float) -> Any:
     return target._replace(links=moved(target.links), current=moved(target.current))
 
 
+def governor_command(reach_m: float, out: Path | str, source: Path | str) -> str:
+    """The command line that writes the governed copy `out` of `source` (cards quote it)."""
+    return f".venv/bin/python -m core.skills.governor --reach {reach_m:g} --out {out} {source}"
+
+
 def governed_checkpoint(source: Path, out: Path, reach_m: float) -> dict[str, Any]:
     """Write a copy of the tracker checkpoint `source` to `out` with the governor's reach
     set to `reach_m` [m]; returns its config.json."""
@@ -65,10 +70,10 @@ def governed_checkpoint(source: Path, out: Path, reach_m: float) -> dict[str, An
             f"core/skills/governor.py at a reach of {reach_m:g} m "
             "(`SkillConfig.target_reach_m`): the target is moved horizontally towards the "
             "simulated pelvis until their pelvises are at most that far apart.", "",
-            f"- Command: `.venv/bin/python -m core.skills.governor --reach {reach_m:g} "
-            f"--out {out} {source}`",
+            f"- Command: `{governor_command(reach_m, out, source)}`",
             f"- How the weights were made: `{source}/card.md`; optimiser time "
             f"{info['wall_seconds'] / 3600:.2f} h (the source's; the copy trains nothing)",
+            f"- Data: motion library hash {info['library_hash']} (the source's)",
             "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker`)."]
     (out / "card.md").write_text("\n".join(card) + "\n")
     return info
