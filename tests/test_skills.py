@@ -193,6 +193,25 @@ def test_warmup_ramps_the_step_size_from_zero():
     np.testing.assert_allclose(warm[4], plain[4], rtol=1e-6)
 
 
+def test_cosine_decay_ends_at_the_final_rate():
+    """With a constant gradient Adam's step is the learning rate: after the warm-up it
+    falls by a cosine from the peak to `final_learning_rate` at the last iteration."""
+    params = {"w": jnp.zeros(2)}
+    grads = {"w": jnp.array([0.3, -4.0])}
+    config = replace(TrainConfig(), learning_rate=1e-2, warmup=2, iterations=10,
+                     final_learning_rate=1e-3)
+    optimizer = make_optimizer(config)
+    opt_state, sizes = optimizer.init(params), []
+    for _ in range(11):
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        sizes.append(float(np.abs(np.asarray(updates["w"])).mean()))
+    np.testing.assert_allclose(sizes[2], 1e-2, rtol=1e-3)  # the peak, right after warm-up
+    # half-way through the decay: the mean of peak and end
+    np.testing.assert_allclose(sizes[6], 0.5 * (1e-2 + 1e-3), rtol=1e-3)
+    np.testing.assert_allclose(sizes[10], 1e-3, rtol=1e-3)
+    assert np.all(np.diff(sizes[2:]) <= 0)  # never rises after the peak
+
+
 def test_lead_in_starts_the_window_at_the_frame_it_reached(library):
     bank = build_bank(library, loop_seconds=3.0, names=("walk",))
     sys = load_system(FAST_SIM)

@@ -95,6 +95,7 @@ def plot_curve(log: list[dict[str, float]], path: Path) -> None:
 # Training settings that `core.skills.train` takes as flags, by their TrainConfig names.
 TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--truncate-every",
                "learning_rate": "--learning-rate", "warmup": "--warmup",
+               "final_learning_rate": "--final-learning-rate",
                "balance_weight": "--balance-weight",
                "pos_weight": "--pos-weight", "pose_weight": "--pose-weight",
                "replay_threshold_m": "--replay-threshold", "lead_in": "--lead-in",

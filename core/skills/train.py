@@ -63,6 +63,11 @@ class TrainConfig:
     # weight by about the full rate; on the walk specialist that undid the run it continued
     # (docs/tracker.md, session 16).
     warmup: int = 0
+    # Cosine decay of the learning rate, after the warm-up, to this at the run's last
+    # iteration (None = constant). Counted in the run's own optimiser steps, so it suits a
+    # run from scratch, whose steps are its iterations: a chain of runs at falling constant
+    # rates took 16 h (docs/tracker.md, session 42).
+    final_learning_rate: float | None = None
     grad_clip: float = 0.4  # global-norm clipping per window (public code: 0.4, per batch)
     replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
     # Up to this many control steps (uniform per window) of the policy's own tracking, with
@@ -416,8 +421,13 @@ def init_params(skill: SkillConfig, seed: int) -> Any:
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam, after a linear warm-up of `config.warmup` iterations; the gradient clipping
-    happens per rollout window, before averaging (`train`)."""
+    """Adam, after a linear warm-up of `config.warmup` iterations, optionally decaying to
+    `config.final_learning_rate` by a cosine; the gradient clipping happens per rollout
+    window, before averaging (`train`)."""
+    if config.final_learning_rate is not None:
+        return optax.adam(optax.warmup_cosine_decay_schedule(
+            0.0, config.learning_rate, config.warmup, max(config.iterations, config.warmup + 1),
+            config.final_learning_rate))
     if config.warmup <= 0:
         return optax.adam(config.learning_rate)
     return optax.adam(optax.linear_schedule(0.0, config.learning_rate, config.warmup))
@@ -557,6 +567,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window", type=int, default=TrainConfig.window)
     parser.add_argument("--truncate-every", type=int, default=TrainConfig.truncate_every)
     parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    parser.add_argument("--final-learning-rate", type=float,
+                        default=TrainConfig.final_learning_rate,
+                        help="cosine-decay the learning rate to this by the last iteration "
+                             "(a run from scratch; default: constant)")
     parser.add_argument("--warmup", type=int, default=TrainConfig.warmup,
                         help="iterations of linear learning-rate warm-up (for --init-from)")
     parser.add_argument("--balance-weight", type=float, default=TrainConfig.balance_weight)
@@ -635,6 +649,7 @@ def main(argv: list[str] | None = None) -> None:
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
                      learning_rate=args.learning_rate, warmup=args.warmup,
+                     final_learning_rate=args.final_learning_rate,
                      balance_weight=args.balance_weight,
                      pos_weight=args.pos_weight, pose_weight=args.pose_weight,
                      replay_threshold_m=args.replay_threshold, lead_in=args.lead_in,
