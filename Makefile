@@ -5,7 +5,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 
-.PHONY: demo test data lint bench-character docs-images train-tracker train-planner \
+.PHONY: demo test data lint bench-character docs-images train-tracker train-all-clip-tracker \
+	train-planner \
 	train-evaluator train-walk-specialist train-locomotion train-locomotion-captured train-locomotion-continued \
 	train-locomotion-pushed train-locomotion-push-every train-locomotion-box-hits \
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
@@ -49,7 +50,7 @@ bench-character: $(INSTALLED)
 
 # The all-clip recipe (checkpoints/tracker/card.md, session 9; not the server's tracker since
 # session 25): 75 iterations, 6.5-13 min on 2 cores.
-train-tracker: $(INSTALLED)
+train-all-clip-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train --residual-on-feedforward --balance-feedback --feedback-on-current \
 		--pos-weight 0.2 --pose-weight 1.0 --learning-rate 1e-4 --iterations 75 \
 		--run-dir runs/tracker --export checkpoints/tracker
@@ -196,6 +197,19 @@ train-locomotion-averaged: $(INSTALLED)
 		--run-dir runs/averaged_scale --export runs/averaged_scale/export
 	$(PY) -m core.skills.average --out checkpoints/locomotion_averaged \
 		checkpoints/locomotion_world_weight8 $(AVERAGED_RUNS:%=runs/averaged_%/export)
+
+# Issue 3's `make train-tracker`, within its 3 h (checkpoints/locomotion_3h*/card.md,
+# docs/tracker.md session 42): the chain's last recipe (the 7 locomotion clips as captured,
+# every window pushed where the boxes hit, the world body positions weighted 8, the walks
+# drawn twice as often) in one run from the hand-written controller, 2,400 iterations with
+# the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the server's.
+# About 1.7 h pinned to one core (session 42).
+train-tracker: $(INSTALLED)
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
+		--learning-rate 1e-4 --final-learning-rate 1e-5 --iterations 2400 \
+		--run-dir runs/locomotion_3h --export checkpoints/locomotion_3h
+	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_3h_governed \
+		checkpoints/locomotion_3h
 
 # The server's tracker since session 41: locomotion_averaged's weights with the reference
 # governor at 5 cm (core/skills/governor.py, docs/tracker.md session 41). Trains nothing.

@@ -29,8 +29,9 @@ from core.skills.tracker import Normalizer
 # the lowest errors on the walking clips, as few falls under thrown boxes as any
 # (docs/tracker.md, sessions 30-40), and since session 41 with the target governed to within
 # 5 cm of the body (core/skills/governor.py): a third fewer falls under thrown boxes on the
-# walking clips. checkpoints/tracker is the all-clip recipe of `make train-tracker`
-# (session 9).
+# walking clips. checkpoints/tracker is the all-clip recipe of `make
+# train-all-clip-tracker` (session 9); `make train-tracker` (within the 3 h) makes
+# checkpoints/locomotion_3h and its governed copy.
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_governed"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
