@@ -203,7 +203,7 @@ train-locomotion-averaged: $(INSTALLED)
 # every window pushed where the boxes hit, the world body positions weighted 8, the walks
 # drawn twice as often) in one run from the hand-written controller, 2,400 iterations with
 # the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the server's.
-# About 1.7 h pinned to one core (session 42).
+# 1.87 h of optimiser time pinned to one core (session 42).
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
 		--learning-rate 1e-4 --final-learning-rate 1e-5 --iterations 2400 \

@@ -64,9 +64,9 @@ class TrainConfig:
     # (docs/tracker.md, session 16).
     warmup: int = 0
     # Cosine decay of the learning rate, after the warm-up, to this at the run's last
-    # iteration (None = constant). Counted in the run's own optimiser steps, so it suits a
-    # run from scratch, whose steps are its iterations: a chain of runs at falling constant
-    # rates took 16 h (docs/tracker.md, session 42).
+    # iteration (None = constant), over the run's own steps (a run --init-from a checkpoint
+    # at iteration k takes iterations - k): a chain of runs at falling constant rates took
+    # 16 h (docs/tracker.md, session 42).
     final_learning_rate: float | None = None
     grad_clip: float = 0.4  # global-norm clipping per window (public code: 0.4, per batch)
     replay_threshold_m: float = 0.2  # demo replay: reset when mean body error exceeds this
@@ -420,13 +420,16 @@ def init_params(skill: SkillConfig, seed: int) -> Any:
                       jnp.zeros(TARGET_INPUT_SIZE))
 
 
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+def make_optimizer(config: TrainConfig, steps: int | None = None
+                   ) -> optax.GradientTransformation:
     """Adam, after a linear warm-up of `config.warmup` iterations, optionally decaying to
-    `config.final_learning_rate` by a cosine; the gradient clipping happens per rollout
-    window, before averaging (`train`)."""
+    `config.final_learning_rate` by a cosine over the run's `steps` (default: all
+    `config.iterations`); the gradient clipping happens per rollout window, before
+    averaging (`train`)."""
     if config.final_learning_rate is not None:
+        steps = config.iterations if steps is None else steps
         return optax.adam(optax.warmup_cosine_decay_schedule(
-            0.0, config.learning_rate, config.warmup, max(config.iterations, config.warmup + 1),
+            0.0, config.learning_rate, config.warmup, max(steps, config.warmup + 1),
             config.final_learning_rate))
     if config.warmup <= 0:
         return optax.adam(config.learning_rate)
@@ -477,7 +480,8 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
                                        config.plan_share, config.clip_weights)
     sys = load_system(sim_config)
     model = SkillCVAE(skill)
-    optimizer = make_optimizer(config)
+    first_iteration = 0 if loaded is None else int(loaded.info["iteration"])
+    optimizer = make_optimizer(config, config.iterations - first_iteration)
     loss_fn = make_rollout_loss(config, skill, sim_config, sys, model, bank, norm)
 
     window_grad = jax.value_and_grad(loss_fn, has_aux=True)
@@ -507,9 +511,9 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         return optax.apply_updates(params, updates), opt_state, metrics, jnp.median(norms)
 
     params = init_params(skill, config.seed)
-    first_iteration, earlier_wall = 0, 0.0
+    earlier_wall = 0.0
     if loaded is not None:
-        params, first_iteration = loaded.params, int(loaded.info["iteration"])
+        params = loaded.params
         earlier_wall = float(loaded.info["wall_seconds"])
     state = TrainState(params, optimizer.init(params), first_iteration,
                        jax.random.PRNGKey(config.seed + 1 + first_iteration))
