@@ -11,7 +11,7 @@ import numpy as np
 import optax
 import pytest
 
-from core.checkpoint import load_json
+from core.checkpoint import load_json, save_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
@@ -569,6 +569,16 @@ def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):
     for name in ("loss", "pos", "rot", "vel", "ang", "kl", "balance", "pose",
                  "body_error_m", "replay_rate", "grad_norm"):
         assert all(np.isfinite(r[name]) for r in log), name
+    with pytest.raises(ValueError, match="past the 2 asked for"):
+        train(config, skill, sim, tmp_path, progress=False)
+    # A run planned longer and stopped at a saved iteration, resumed with that iteration as
+    # its end, runs nothing and records the shorter run it is.
+    progress = load_json(tmp_path / "progress.json")
+    save_json(tmp_path / "progress.json",
+              {**progress, "train": {**progress["train"], "iterations": 7}})
+    train(replace(config, iterations=3), skill, sim, tmp_path, progress=False)
+    assert load_json(tmp_path / "progress.json")["train"]["iterations"] == 3
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 3
     # The exported card's command reproduces the run's non-default settings.
     export_checkpoint(tmp_path, tmp_path / "export", curve_png=tmp_path / "curve.png")
     card = (tmp_path / "export" / "card.md").read_text()

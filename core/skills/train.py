@@ -522,6 +522,9 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
                "init_from": None if init_from is None else str(init_from)}
     resumed = load_run(run_dir, state)
     if resumed is not None:
+        if resumed.iteration > config.iterations:
+            raise ValueError(f"{run_dir} is at iteration {resumed.iteration}, past the "
+                             f"{config.iterations} asked for")
         state = resumed
         saved = load_json(run_dir / "progress.json")
         for name in ("warm_start_error_rad", "warm_start_seconds", "init_from"):
@@ -557,10 +560,14 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         bar.set_postfix(loss=f"{metrics['loss']:.3f}", err=f"{metrics['body_error_m']:.3f}",
                         replay=f"{metrics['replay_rate']:.2f}")
         bar.update(1)
-        if iteration % config.checkpoint_every == 0 or iteration == config.iterations:
+        if iteration % config.checkpoint_every == 0:
             save_run(run_dir, TrainState(params, opt_state, iteration, key), configs)
     bar.close()
-    return TrainState(params, opt_state, iteration, key)
+    # Saved at the end even when nothing ran: a run stopped at a saved iteration and resumed
+    # with that as its --iterations then records the run it is (the same draws and steps).
+    final = TrainState(params, opt_state, iteration, key)
+    save_run(run_dir, final, configs)
+    return final
 
 
 def main(argv: list[str] | None = None) -> None:
