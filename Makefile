@@ -202,14 +202,19 @@ train-locomotion-averaged: $(INSTALLED)
 # docs/tracker.md session 42): the chain's last recipe (the 7 locomotion clips as captured,
 # every window pushed where the boxes hit, the world body positions weighted 8, the walks
 # drawn twice as often) in one run from the hand-written controller, 2,400 iterations with
-# the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the server's.
-# 1.87 h of optimiser time pinned to one core (session 42).
+# the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the server's
+# (1.87 h of optimiser time pinned to one core, session 42); then 900 iterations more with
+# the governor on in training and the world positions weighted 4, at 2e-5 (0.80 h, session
+# 43): checkpoints/locomotion_3h_continued, 2.75 h of wall time in all.
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
 		--learning-rate 1e-4 --final-learning-rate 1e-5 --iterations 2400 \
 		--run-dir runs/locomotion_3h --export checkpoints/locomotion_3h
 	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_3h_governed \
 		checkpoints/locomotion_3h
+	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 4 \
+		--target-reach 0.05 --iterations 3300 --init-from checkpoints/locomotion_3h_governed \
+		--run-dir runs/locomotion_3h_continued --export checkpoints/locomotion_3h_continued
 
 # The server's tracker since session 41: locomotion_averaged's weights with the reference
 # governor at 5 cm (core/skills/governor.py, docs/tracker.md session 41). Trains nothing.
