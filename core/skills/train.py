@@ -560,11 +560,13 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
         bar.set_postfix(loss=f"{metrics['loss']:.3f}", err=f"{metrics['body_error_m']:.3f}",
                         replay=f"{metrics['replay_rate']:.2f}")
         bar.update(1)
-        if iteration % config.checkpoint_every == 0:
+        if iteration % config.checkpoint_every == 0 and iteration < config.iterations:
             save_run(run_dir, TrainState(params, opt_state, iteration, key), configs)
     bar.close()
     # Saved at the end even when nothing ran: a run stopped at a saved iteration and resumed
-    # with that as its --iterations then records the run it is (the same draws and steps).
+    # with that as its --iterations then records the run it is, the same draws and steps as
+    # a run asked for that many from the start (at a constant learning rate; a cosine decay,
+    # --final-learning-rate, spans the iterations the run was started with).
     final = TrainState(params, opt_state, iteration, key)
     save_run(run_dir, final, configs)
     return final
