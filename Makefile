@@ -199,22 +199,31 @@ train-locomotion-averaged: $(INSTALLED)
 		checkpoints/locomotion_world_weight8 $(AVERAGED_RUNS:%=runs/averaged_%/export)
 
 # Issue 3's `make train-tracker`, within its 3 h (checkpoints/locomotion_3h*/card.md,
-# docs/tracker.md session 42): the chain's last recipe (the 7 locomotion clips as captured,
-# every window pushed where the boxes hit, the world body positions weighted 8, the walks
-# drawn twice as often) in one run from the hand-written controller, 2,400 iterations with
-# the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the server's
-# (1.87 h of optimiser time pinned to one core, session 42); then 900 iterations more with
-# the governor on in training and the world positions weighted 4, at 2e-5 (0.80 h, session
-# 43): checkpoints/locomotion_3h_continued, 2.75 h of wall time in all.
+# docs/tracker.md sessions 42-44): the chain's last recipe (the 7 locomotion clips as
+# captured, every window pushed where the boxes hit, the world body positions weighted 8, the
+# walks drawn twice as often) in one run from the hand-written controller, 2,400 iterations
+# with the learning rate decaying from 1e-4 to 1e-5, then the governor at 5 cm as on the
+# server's (1.87 h of optimiser time pinned to one core, session 42); then, at 2e-5 with the
+# governor on in training, the world positions weighted lower: 450 iterations at weight 1,
+# 450 more with walker_turn_left1 drawn three times as often, 300 at weight 2 (1.03 h,
+# session 44): checkpoints/locomotion_3h_lowered, 2.98 h of wall time in all.
+TURN_WEIGHTED = --clip-weights 2 1 2 1 3 1.5 3
+LOWERED_RECIPE = $(LOWER_LR_RECIPE) --target-reach 0.05
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
 		--learning-rate 1e-4 --final-learning-rate 1e-5 --iterations 2400 \
 		--run-dir runs/locomotion_3h --export checkpoints/locomotion_3h
 	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_3h_governed \
 		checkpoints/locomotion_3h
-	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 4 \
-		--target-reach 0.05 --iterations 3300 --init-from checkpoints/locomotion_3h_governed \
-		--run-dir runs/locomotion_3h_continued --export checkpoints/locomotion_3h_continued
+	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(WALKS_WEIGHTED) --pos-weight 1 \
+		--iterations 2850 --init-from checkpoints/locomotion_3h_governed \
+		--run-dir runs/locomotion_3h_world1 --export runs/locomotion_3h_world1/export
+	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(TURN_WEIGHTED) --pos-weight 1 \
+		--iterations 3300 --init-from runs/locomotion_3h_world1/export \
+		--run-dir runs/locomotion_3h_turn_weighted --export runs/locomotion_3h_turn_weighted/export
+	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(TURN_WEIGHTED) --pos-weight 2 \
+		--iterations 3600 --init-from runs/locomotion_3h_turn_weighted/export \
+		--run-dir runs/locomotion_3h_lowered --export checkpoints/locomotion_3h_lowered
 
 # The server's tracker since session 41: locomotion_averaged's weights with the reference
 # governor at 5 cm (core/skills/governor.py, docs/tracker.md session 41). Trains nothing.

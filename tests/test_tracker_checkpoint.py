@@ -11,7 +11,7 @@ closer than the server's in session 34, the server's in sessions 35-36 (locomoti
 closer than the one before it, and the server's in session 37 (locomotion_world_weighted)
 the walk closer than that; the server's in session 38 (locomotion_world_weight4) passes the
 fast test too, and so does the one `make train-tracker` makes within the issue's 3 h
-(locomotion_3h_continued, sessions 42-43), which also follows a captured turn for 10 s."""
+(locomotion_3h_lowered, sessions 42-44), which also follows a captured turn for 10 s."""
 
 from __future__ import annotations
 
@@ -72,15 +72,15 @@ def test_world_weight4_tracker_follows_two_seconds_of_walking(checkpoints: Path,
 
 def test_three_hour_tracker_follows_the_walk_and_a_captured_turn(checkpoints: Path,
                                                                  library: MotionLibrary):
-    """checkpoints/locomotion_3h_continued, what `make train-tracker` ends with (sessions
-    42-43: 2,400 iterations from the hand-written controller, governed to within 5 cm, then
-    900 more with the governor on in training; 2.75 h of wall time), passes the issue's fast
-    test, the first 2 s of the walk under 0.08 m (measured 0.051 m on one core,
-    `bench.error_split --clips walk --seconds 2`), and follows the first left turn for 10 s
-    within the issue's 0.04 m (bench.tracker: 0.030 m)."""
-    assert_walks(checkpoints / "locomotion_3h_continued", library, FRAMES, 0.08)
-    assert_walks(checkpoints / "locomotion_3h_continued", library, 301, 0.04, None,
-                 "walker_turn_left1")
+    """checkpoints/locomotion_3h_lowered, what `make train-tracker` ends with (sessions
+    42-44: 2,400 iterations from the hand-written controller, governed to within 5 cm, then
+    1,200 more with the governor on in training and the world positions weighted lower; 2.98 h
+    of wall time), passes the issue's fast test, the first 2 s of the walk under 0.08 m
+    (measured 0.061 m on one core, `bench.error_split --clips walk --seconds 2`), and follows
+    the last right turn for 10 s within the issue's 0.04 m (bench.tracker: 0.028 m)."""
+    assert_walks(checkpoints / "locomotion_3h_lowered", library, FRAMES, 0.08)
+    assert_walks(checkpoints / "locomotion_3h_lowered", library, 301, 0.04, None,
+                 "walker_turn_right1")
 
 
 def test_walk_specialist_walks_ten_seconds_on_planted_feet(checkpoints: Path,

@@ -31,7 +31,7 @@ from core.skills.tracker import Normalizer
 # 5 cm of the body (core/skills/governor.py): a third fewer falls under thrown boxes on the
 # walking clips. checkpoints/tracker is the all-clip recipe of `make
 # train-all-clip-tracker` (session 9); `make train-tracker` (within the 3 h) makes
-# checkpoints/locomotion_3h, its governed copy and locomotion_3h_continued.
+# checkpoints/locomotion_3h, its governed copy and locomotion_3h_lowered.
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_governed"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
