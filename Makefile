@@ -208,20 +208,21 @@ train-locomotion-averaged: $(INSTALLED)
 # 450 more with walker_turn_left1 drawn three times as often, 300 at weight 2 (1.03 h,
 # session 44): checkpoints/locomotion_3h_lowered, 2.98 h of wall time in all.
 TURN_WEIGHTED = --clip-weights 2 1 2 1 3 1.5 3
-LOWERED_RECIPE = $(LOWER_LR_RECIPE) --target-reach 0.05
+# The recipe with the governor on in training too (core/skills/governor.py).
+GOVERNED_RECIPE = $(LOWER_LR_RECIPE) --target-reach 0.05
 train-tracker: $(INSTALLED)
 	$(PY) -m core.skills.train $(LOWER_LR_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
 		--learning-rate 1e-4 --final-learning-rate 1e-5 --iterations 2400 \
 		--run-dir runs/locomotion_3h --export checkpoints/locomotion_3h
 	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_3h_governed \
 		checkpoints/locomotion_3h
-	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(WALKS_WEIGHTED) --pos-weight 1 \
+	$(PY) -m core.skills.train $(GOVERNED_RECIPE) $(WALKS_WEIGHTED) --pos-weight 1 \
 		--iterations 2850 --init-from checkpoints/locomotion_3h_governed \
 		--run-dir runs/locomotion_3h_world1 --export runs/locomotion_3h_world1/export
-	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(TURN_WEIGHTED) --pos-weight 1 \
+	$(PY) -m core.skills.train $(GOVERNED_RECIPE) $(TURN_WEIGHTED) --pos-weight 1 \
 		--iterations 3300 --init-from runs/locomotion_3h_world1/export \
 		--run-dir runs/locomotion_3h_turn_weighted --export runs/locomotion_3h_turn_weighted/export
-	$(PY) -m core.skills.train $(LOWERED_RECIPE) $(TURN_WEIGHTED) --pos-weight 2 \
+	$(PY) -m core.skills.train $(GOVERNED_RECIPE) $(TURN_WEIGHTED) --pos-weight 2 \
 		--iterations 3600 --init-from runs/locomotion_3h_turn_weighted/export \
 		--run-dir runs/locomotion_3h_lowered --export checkpoints/locomotion_3h_lowered
 
