@@ -10,12 +10,15 @@ the link whose origin is nearest the box's centre (a box at the pelvis's height 
 hip, the thigh's origin, than the pelvis's origin), with the box's change of momentum in
 that step and its height above the pelvis (hits on a fallen character are counted too).
 Prints, per link with both sides pooled, how many hits, how many were followed by a fall
-within `FALL_WINDOW_S`, the median impulse and height; then, per run that fell, how the fall
-came (`fall_story`: when the body went astray of the reference for good, the last hit before
-that, the lowest a foot's origin went, and the steps at which the floor threw the pelvis
-up). With --json the last line is {"hits": [...], "per_link": {...}, "weights": {link:
-share}, "falls": [...]} (the weights are what `core.sim.perturbation.BOX_HIT_LINKS` was set
-from, docs/tracker.md session 32; the falls' stories are session 41's).
+within `FALL_WINDOW_S`, the median impulse and height; how many runs fall after their first
+hit came from the front (bearing under 90 degrees, `bearing`), from behind, or with no hit;
+then, per run that fell, how the fall came (`fall_story`: when the body went astray of the
+reference for good, the last hit before that, the lowest a foot's origin went, and the steps
+at which the floor threw the pelvis up). With --json the last line is {"hits": [...],
+"per_link": {...}, "weights": {link: share}, "falls": [...], "by_first_hit": {"front" |
+"behind" | "none": {"runs", "falls"}}} (the weights are what
+`core.sim.perturbation.BOX_HIT_LINKS` was set from, docs/tracker.md session 32; the falls'
+stories are session 41's, the bearings session 45's).
 """
 
 from __future__ import annotations
@@ -49,13 +52,27 @@ ASTRAY_M = 0.1  # [m] a body error above this, held until the fall, is astray fo
 # floor: a foot sunk into the floor pushed out hard (docs/physics.md, session 41)
 LAUNCH_M_S = 2.0
 FEET = (SKELETON.index("left_foot"), SKELETON.index("right_foot"))
+THIGHS = (SKELETON.index("left_thigh"), SKELETON.index("right_thigh"))
+
+
+def bearing(pos: np.ndarray, box_vel: np.ndarray) -> float:
+    """[deg] where a box moving at `box_vel` (3,) [m/s] comes from, seen by a body with link
+    positions (13, 3) [m]: 0 straight ahead, 90 from a side, 180 from straight behind. The
+    body faces the horizontal perpendicular of its hips (left thigh minus right), turned
+    to the front."""
+    left = pos[THIGHS[0], :2] - pos[THIGHS[1], :2]
+    facing = np.array([left[1], -left[0]])
+    source = -box_vel[:2]
+    cosine = facing @ source / (np.linalg.norm(facing) * np.linalg.norm(source) + 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: int
-               ) -> list[tuple[int, int, float, float]]:
-    """(step, link, impulse [N s], height above the pelvis [m]) of the first hit after each
-    throw, from one rollout's link positions (T, 13, 3), box positions (T, 3) and box
-    velocities (T, 3); throws come every `period` steps."""
+               ) -> list[tuple[int, int, float, float, float]]:
+    """(step, link, impulse [N s], height above the pelvis [m], bearing [deg]) of the first
+    hit after each throw, from one rollout's link positions (T, 13, 3), box positions (T, 3)
+    and box velocities (T, 3); throws come every `period` steps. The bearing is the box's
+    (`bearing`) in the step before the hit."""
     jump = np.linalg.norm(np.diff(box_vel, axis=0), axis=1)  # jump[t - 1]: into step t
     hits, seen = [], set()
     for t in range(1, len(box)):
@@ -65,7 +82,7 @@ def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: in
             continue
         seen.add(t // period)
         hits.append((t, int(np.argmin(distance)), float(PROJECTILE_MASS * jump[t - 1]),
-                     float(box[t, 2] - pos[t, 0, 2])))
+                     float(box[t, 2] - pos[t, 0, 2]), bearing(pos[t - 1], box_vel[t - 1])))
     return hits
 
 
@@ -109,6 +126,7 @@ def main() -> None:
     library = load_library()
     frames = round(EVAL_SECONDS * tracker.sim_config.control_hz) + 1
     hits, falls = [], []
+    by_first_hit = {side: {"runs": 0, "falls": 0} for side in ("front", "behind", "none")}
     for clip, seed in tqdm([(c, 1000 + k) for c in args.clips for k in range(args.runs)],
                            desc="runs with boxes"):
         (q, qd, ref), _ = reference(library, clip, frames)
@@ -117,10 +135,13 @@ def main() -> None:
         fallen = np.asarray(has_fallen(pos, ref_pos))
         fall = int(np.argmax(fallen)) if fallen.any() else None
         run_hits = first_hits(pos, box, box_vel, period)
-        for t, link, impulse, height in run_hits:
+        for t, link, impulse, height, angle in run_hits:
             hits.append({"clip": clip, "seed": seed, "step": t, "link": SKELETON.names[link],
-                         "impulse_n_s": impulse, "height_m": height,
+                         "impulse_n_s": impulse, "height_m": height, "bearing_deg": angle,
                          "fall_follows": fall is not None and t <= fall < t + fall_window})
+        first = ("none" if not run_hits else "front" if run_hits[0][4] < 90 else "behind")
+        by_first_hit[first]["runs"] += 1
+        by_first_hit[first]["falls"] += fall is not None
         if fall is not None:
             story = fall_story(pos, body_error(pos, ref_pos), fall,
                                [t for t, *_ in run_hits], tracker.sim_config.control_hz)
@@ -139,6 +160,8 @@ def main() -> None:
         print(f"{name:10s} hits {row['hits']:3d}  falls within {FALL_WINDOW_S:g} s "
               f"{row['falls_following']:3d}  impulse {row['median_impulse_n_s']:.1f} N s  "
               f"height above the pelvis {row['median_height_m']:+.2f} m")
+    print("the run's first hit from " + "; ".join(
+        f"{side}: {row['falls']} of {row['runs']} runs fall" for side, row in by_first_hit.items()))
     for run in falls:
         hit = "none" if run["last_hit_s"] is None else f"{run['last_hit_s']:.2f} s"
         throws = ", ".join(f"{t:.2f}" for t in run["launches_s"])
@@ -150,7 +173,7 @@ def main() -> None:
         weights = {name: len(group) / len(hits) for name, group in groups.items()}
         print(json.dumps({"hits": hits, "per_link": per_link, "weights": weights,
                           "tracker": str(args.tracker), "clips": args.clips,
-                          "runs": args.runs, "falls": falls,
+                          "runs": args.runs, "falls": falls, "by_first_hit": by_first_hit,
                           "bench_seconds": time.perf_counter() - start}))
 
 

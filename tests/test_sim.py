@@ -211,6 +211,27 @@ def test_pushed_links_are_drawn_as_often_as_the_boxes_hit_them():
     assert set(np.asarray(jax.vmap(lambda k: random_link(PushConfig(), k))(keys[:50]))) == {0}
 
 
+def test_pushes_from_the_front_come_against_the_heading():
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    heading = 2.0  # [rad] the body faces (cos 2, sin 2)
+    facing = np.array([np.cos(heading), np.sin(heading)])
+
+    def along(share: float) -> np.ndarray:
+        config = PushConfig(from_front_share=share)
+        impulses = np.asarray(jax.vmap(lambda k: random_impulse(config, k, heading))(keys))
+        return impulses[:, :2] @ facing / np.linalg.norm(impulses[:, :2], axis=1)
+
+    assert (along(1.0) <= 1e-6).all()  # every one within 90 degrees of straight back
+    # Uniform within the back half: the mean of cos over (-90, 90) degrees is 2 / pi.
+    assert float(-along(1.0).mean()) == pytest.approx(2 / np.pi, abs=0.02)
+    # Half from the front, half from anywhere: three quarters against the heading.
+    assert float((along(0.5) < 0).mean()) == pytest.approx(0.75, abs=0.03)
+    # Without the share, the draw is the one every run before it made.
+    np.testing.assert_array_equal(
+        np.asarray(random_impulse(PushConfig(), keys[0], heading)),
+        np.asarray(random_impulse(PushConfig(), keys[0])))
+
+
 def test_throws_happen_once_a_second():
     config = PerturbationConfig()
     steps = jnp.arange(91)

@@ -81,6 +81,7 @@ def test_a_box_hit_is_the_first_velocity_jump_near_a_link_after_each_throw():
     pos = np.zeros((steps, 13, 3))
     pos[:, :, 2] = 0.9  # every link origin at the pelvis's height, at x = 0 ...
     pos[:, 4, 0] = 0.3  # ... but the right forearm, 0.3 m ahead
+    pos[:, 10, 1], pos[:, 7, 1] = 0.1, -0.1  # the hips across +y: the body faces +x
     box = np.tile([3.0, 0.0, 1.0], (steps, 1))
     velocity = np.zeros((steps, 3))
     velocity[5:] = [-5.0, 0.0, 0.0]  # thrown at step 5: a jump 3 m away, not a hit
@@ -91,10 +92,22 @@ def test_a_box_hit_is_the_first_velocity_jump_near_a_link_after_each_throw():
     box[40] = [0.0, 0.0, 0.1]
     velocity[40:] = [0.0, 0.0, 0.0]  # lands on the floor under the pelvis: not a hit
     hits = first_hits(pos, box, velocity, period)
-    assert [(t, link) for t, link, _, _ in hits] == [(10, 4)]
-    _, _, impulse, height = hits[0]
+    assert [(t, link) for t, link, *_ in hits] == [(10, 4)]
+    _, _, impulse, height, bearing = hits[0]
     assert impulse == pytest.approx(2.0 * 6.0)  # the 2 kg box's change of momentum [N s]
     assert height == pytest.approx(0.1)
+    assert bearing == pytest.approx(0.0, abs=1e-3)  # it flew at the body from straight ahead
+
+
+def test_a_box_s_bearing_is_where_it_comes_from_seen_by_the_body():
+    from bench.box_hits import bearing
+
+    pos = np.zeros((13, 3))
+    pos[10, :2], pos[7, :2] = [-0.1, 0.0], [0.1, 0.0]  # the left hip at -x: facing +y
+    assert bearing(pos, np.array([0.0, -5.0, -1.0])) == pytest.approx(0.0, abs=1e-3)
+    assert bearing(pos, np.array([0.0, 5.0, 0.0])) == pytest.approx(180.0, abs=1e-3)
+    assert bearing(pos, np.array([3.0, 3.0, 0.0])) == pytest.approx(135.0, abs=1e-3)
+    assert bearing(pos, np.array([-4.0, 0.0, 0.0])) == pytest.approx(90.0, abs=1e-3)
 
 
 def test_a_falls_story_dates_the_stray_the_hit_before_it_and_the_floors_throw():

@@ -127,12 +127,23 @@ class PushConfig:
     # (link name, weight) pairs the pushed link is drawn from; the default is the pelvis
     # alone (what every run with pushes before session 32 used).
     links: tuple[tuple[str, float], ...] = (("pelvis", 1.0),)
+    # Share of the pushes that come from the front: directed against the body's heading,
+    # within 90 degrees of straight back. Every fall of the walk under the evaluation's
+    # boxes follows a box from the front (docs/tracker.md, session 45); the rest of the
+    # pushes come from any horizontal direction.
+    from_front_share: float = 0.0
 
 
-def random_impulse(config: PushConfig, key: jax.Array) -> jax.Array:
-    """A world-frame impulse (3,) [N s]: random horizontal direction, magnitude uniform."""
+def random_impulse(config: PushConfig, key: jax.Array, heading: jax.Array | float = 0.0
+                   ) -> jax.Array:
+    """A world-frame impulse (3,) [N s]: random horizontal direction (from the front of a
+    body heading `heading` [rad] with probability `config.from_front_share`), magnitude
+    uniform."""
     direction_key, size_key = jax.random.split(key)
     angle = jax.random.uniform(direction_key, (), minval=-jnp.pi, maxval=jnp.pi)
+    if config.from_front_share > 0:  # runs without it draw what they drew before
+        front = jax.random.uniform(jax.random.fold_in(direction_key, 1)) < config.from_front_share
+        angle = jnp.where(front, heading + jnp.pi + angle / 2, angle)
     size = jax.random.uniform(size_key, (), minval=config.min_impulse, maxval=config.max_impulse)
     direction = jnp.array([jnp.cos(angle), jnp.sin(angle), -config.downward])
     return size * direction / jnp.linalg.norm(direction)

@@ -105,7 +105,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "pin_feet": "--pin-feet", "plans": "--plans", "plan_share": "--plan-share",
                "push_share": "--push-share", "push_every": "--push-every",
                "push_at": "--push-at", "push_lead_in": "--push-lead-in",
-               "push_scale": "--push-scale", "push_grace": "--push-grace"}
+               "push_scale": "--push-scale", "push_from_front": "--push-from-front",
+               "push_grace": "--push-grace"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward",
@@ -259,6 +260,8 @@ def _data_line(progress: dict) -> str:
                   else f"one push of {where}")
         scale = train.get("push_scale", 1.0)
         scaled = f" scaled by {scale:g}" if scale != 1.0 else ""
+        front = train.get("push_from_front", 0.0)
+        scaled += f", {front:.0%} of them from the front" if front else ""
         from_lead_in = ", from the lead-in on," if train.get("push_lead_in") else ""
         grace = train.get("push_grace", 0)
         graced = (f", the tracking terms ramped back up over {grace} control steps after each"

@@ -32,7 +32,7 @@ from core.checkpoint import drop_log_after, load_json, save_json
 from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
-from core.rotations import quat_rotate, rotation_6d
+from core.rotations import heading_angle, quat_rotate, rotation_6d
 from core.sim.falls import HEAD, body_error
 from core.sim.perturbation import BOX_HIT_LINKS, PushConfig, push, random_impulse, random_link
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
@@ -131,6 +131,10 @@ class TrainConfig:
     # Impulses this many times the evaluation's box hits (PushConfig's magnitudes): > 1
     # trains on harder hits than the ones the tracker is judged by.
     push_scale: float = 1.0
+    # Share of the pushes from the front, against the body's heading (PushConfig's
+    # from_front_share): the walk falls only after boxes from the front, but a last stage
+    # trained so fell more often, not less (docs/tracker.md, session 45).
+    push_from_front: float = 0.0
     # For this many control steps after each push the tracking terms (all but the balance
     # term) count less, from 1 / (push_grace + 1) just after it back up to all of it, so
     # that the gradient lets a hit body step away from the reference and come back, where
@@ -216,14 +220,16 @@ def make_push(config: TrainConfig, sim_config: SimConfig, sys: Any):
     at_box_hits = config.push_at == "box_hits"
     base = PushConfig(links=BOX_HIT_LINKS) if at_box_hits else PushConfig()
     pushes = replace(base, min_impulse=base.min_impulse * config.push_scale,
-                     max_impulse=base.max_impulse * config.push_scale)
+                     max_impulse=base.max_impulse * config.push_scale,
+                     from_front_share=config.push_from_front)
 
     def pushed(state: Any, key: jax.Array) -> Any:
         link = 0
         if at_box_hits:  # pelvis runs draw what they drew before
             key, link_key = jax.random.split(key)
             link = random_link(pushes, link_key)
-        return push(sim_config, sys, state, random_impulse(pushes, key), link)
+        heading = heading_angle(state.q[3:7])  # the pelvis's (wxyz)
+        return push(sim_config, sys, state, random_impulse(pushes, key, heading), link)
 
     def maybe_push(state: Any, key: jax.Array, now: jax.Array) -> Any:
         # A branch, not a select: the windows run one after another (lax.map), so the
@@ -628,6 +634,8 @@ def main(argv: list[str] | None = None) -> None:
                              "windows start part-way through a recovery")
     parser.add_argument("--push-scale", type=float, default=TrainConfig.push_scale,
                         help="impulses this many times the evaluation's box hits")
+    parser.add_argument("--push-from-front", type=float, default=TrainConfig.push_from_front,
+                        help="share of the pushes from the front, against the body's heading")
     parser.add_argument("--push-grace", type=int, default=TrainConfig.push_grace,
                         help="control steps after each push over which the tracking terms "
                              "ramp back up from 1 / (N + 1) (0: none)")
@@ -673,7 +681,7 @@ def main(argv: list[str] | None = None) -> None:
                      plan_share=args.plan_share, push_share=args.push_share,
                      push_every=args.push_every, push_at=args.push_at,
                      push_lead_in=args.push_lead_in, push_scale=args.push_scale,
-                     push_grace=args.push_grace)
+                     push_from_front=args.push_from_front, push_grace=args.push_grace)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
