@@ -128,9 +128,9 @@ class PushConfig:
     # alone (what every run with pushes before session 32 used).
     links: tuple[tuple[str, float], ...] = (("pelvis", 1.0),)
     # Share of the pushes that come from the front: directed against the body's heading,
-    # within 90 degrees of straight back. Every fall of the walk under the evaluation's
-    # boxes follows a box from the front (docs/tracker.md, session 45); the rest of the
-    # pushes come from any horizontal direction.
+    # within 90 degrees of straight back; the rest come from any horizontal direction. The
+    # walk's falls under the evaluation's boxes follow boxes that hit it from the front, 36
+    # of 37 over two trackers (docs/tracker.md, session 45).
     from_front_share: float = 0.0
 
 

@@ -261,13 +261,13 @@ def _data_line(progress: dict) -> str:
         scale = train.get("push_scale", 1.0)
         scaled = f" scaled by {scale:g}" if scale != 1.0 else ""
         front = train.get("push_from_front", 0.0)
-        scaled += f", {front:.0%} of them from the front" if front else ""
+        fronted = f", {front:.0%} of them from the front" if front else ""
         from_lead_in = ", from the lead-in on," if train.get("push_lead_in") else ""
         grace = train.get("push_grace", 0)
         graced = (f", the tracking terms ramped back up over {grace} control steps after each"
                   if grace else "")
         parts.append(f"{train['push_share']:.0%} of the windows with {pushes}{from_lead_in} "
-                     f"like a hit of the evaluation's box{scaled} "
+                     f"like a hit of the evaluation's box{scaled}{fronted} "
                      f"(core.sim.perturbation.push){graced}")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 

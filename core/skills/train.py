@@ -132,8 +132,8 @@ class TrainConfig:
     # trains on harder hits than the ones the tracker is judged by.
     push_scale: float = 1.0
     # Share of the pushes from the front, against the body's heading (PushConfig's
-    # from_front_share): the walk falls only after boxes from the front, but a last stage
-    # trained so fell more often, not less (docs/tracker.md, session 45).
+    # from_front_share): the walk falls after boxes that hit it from the front, but a last
+    # stage trained so fell more often, not less (docs/tracker.md, session 45).
     push_from_front: float = 0.0
     # For this many control steps after each push the tracking terms (all but the balance
     # term) count less, from 1 / (push_grace + 1) just after it back up to all of it, so
@@ -228,7 +228,7 @@ def make_push(config: TrainConfig, sim_config: SimConfig, sys: Any):
         if at_box_hits:  # pelvis runs draw what they drew before
             key, link_key = jax.random.split(key)
             link = random_link(pushes, link_key)
-        heading = heading_angle(state.q[3:7])  # the pelvis's (wxyz)
+        heading = heading_angle(humanoid_q(state)[3:7])  # the pelvis's (wxyz)
         return push(sim_config, sys, state, random_impulse(pushes, key, heading), link)
 
     def maybe_push(state: Any, key: jax.Array, now: jax.Array) -> Any:
