@@ -15,7 +15,15 @@ from core.checkpoint import load_json, save_json
 from core.data.library import MotionLibrary
 from core.rotations import quat_mul, quat_rotate, yaw_quat
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
-from core.skills.checkpoint import _data_line, command_flags, export_checkpoint, load_tracker
+from core.skills.checkpoint import (
+    SIM_FLAGS,
+    SKILL_FLAGS,
+    TRAIN_FLAGS,
+    _data_line,
+    command_flags,
+    export_checkpoint,
+    load_tracker,
+)
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
 from core.skills.references import (
@@ -27,6 +35,7 @@ from core.skills.references import (
 )
 from core.skills.train import (
     TrainConfig,
+    argument_parser,
     balance_error,
     init_params,
     is_push,
@@ -427,6 +436,9 @@ def test_tracking_terms_ramp_back_up_after_each_push():
     progress = {"train": json.loads(json.dumps(asdict(config))), "skill": asdict(SkillConfig()),
                 "sim": asdict(SimConfig()), "library_hash": "0123", "iteration": 10}
     assert " --push-grace 3" in command_flags(progress)
+    assert " --seed" not in command_flags(progress)
+    progress["train"]["seed"] = 3
+    assert command_flags(progress).endswith(" --push-grace 3 --seed 3")
     assert "the tracking terms ramped back up over 3 control steps after each" in _data_line(
         progress)
 
@@ -549,6 +561,28 @@ def test_the_card_names_the_clip_weights():
     progress["train"]["clip_weights"] = []
     assert "--clip-weights" not in command_flags(progress)
     assert "ratio" not in _data_line(progress)
+
+
+def test_the_card_s_command_line_parses_back_to_the_run_s_settings():
+    """Every setting a card writes is an option of `python -m core.skills.train`, and the
+    card's flags read back give the run's values (a rerun with another seed included)."""
+    parser = argument_parser()
+    for table in (TRAIN_FLAGS, SKILL_FLAGS, SIM_FLAGS):
+        assert set(table.values()) <= set(parser._option_string_actions)
+    train_config = replace(TrainConfig(), window=96, push_share=1.0, push_every=30,
+                           push_at="box_hits", seed=3, clips=("walk", "run"),
+                           clip_weights=(2.0, 1.0))
+    progress = {"train": json.loads(json.dumps(asdict(train_config))),
+                "skill": asdict(replace(SkillConfig(), balance_feedback=True,
+                                        target_reach_m=0.05)),
+                "sim": asdict(replace(SimConfig(), solver_iterations=8)),
+                "library_hash": "0123", "iteration": 10}
+    args = parser.parse_args(command_flags(progress).split())
+    assert (args.window, args.push_share, args.push_every, args.push_at, args.seed) == (
+        96, 1.0, 30, "box_hits", 3)
+    assert (args.clips, args.clip_weights) == (["walk", "run"], [2.0, 1.0])
+    assert args.balance_feedback and args.target_reach == 0.05 and args.solver_iterations == 8
+    assert args.batch == TrainConfig.batch and not args.push_lead_in
 
 
 def test_training_logs_every_term_and_resumes(library: MotionLibrary, tmp_path):

@@ -106,7 +106,7 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "push_share": "--push-share", "push_every": "--push-every",
                "push_at": "--push-at", "push_lead_in": "--push-lead-in",
                "push_scale": "--push-scale", "push_from_front": "--push-from-front",
-               "push_grace": "--push-grace"}
+               "push_grace": "--push-grace", "seed": "--seed"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward",

@@ -151,7 +151,7 @@ class TrainConfig:
     pose_weight: float = 0.0
     checkpoint_every: int = 25  # save resumable state this often [iterations]
     warm_start_steps: int = 3000  # supervised PD feed-forward fit before physics (warm_start)
-    seed: int = 0
+    seed: int = 0  # PRNG seed of the initial weights, the warm start and the windows
 
 
 class Metrics(NamedTuple):
@@ -578,7 +578,9 @@ def train(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, run_di
     return final
 
 
-def main(argv: list[str] | None = None) -> None:
+def argument_parser() -> argparse.ArgumentParser:
+    """The command line of `main`; each setting a card reproduces (core.skills.checkpoint's
+    TRAIN_FLAGS, SKILL_FLAGS, SIM_FLAGS) is one of its options."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run-dir", type=Path, default=Path("runs/tracker"))
     parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
@@ -639,6 +641,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--push-grace", type=int, default=TrainConfig.push_grace,
                         help="control steps after each push over which the tracking terms "
                              "ramp back up from 1 / (N + 1) (0: none)")
+    parser.add_argument("--seed", type=int, default=TrainConfig.seed,
+                        help="PRNG seed of the initial weights, the warm start and the windows "
+                             "(another seed reruns a recipe to see how much runs differ)")
     parser.add_argument("--substeps", type=int, default=SimConfig.substeps)
     parser.add_argument("--solver-iterations", type=int, default=SimConfig.solver_iterations,
                         help="contact-solver iterations per physics step (cost of gradients)")
@@ -665,7 +670,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--export", type=Path, default=None,
                         help="after training, write the checkpoint directory here")
     add_cpu_cores_option(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = argument_parser().parse_args(argv)
     pin_to_cores(parse_cores(args.cpu_cores))
     config = replace(TrainConfig(), iterations=args.iterations, batch=args.batch,
                      window=args.window, truncate_every=args.truncate_every,
@@ -681,7 +690,8 @@ def main(argv: list[str] | None = None) -> None:
                      plan_share=args.plan_share, push_share=args.push_share,
                      push_every=args.push_every, push_at=args.push_at,
                      push_lead_in=args.push_lead_in, push_scale=args.push_scale,
-                     push_from_front=args.push_from_front, push_grace=args.push_grace)
+                     push_from_front=args.push_from_front, push_grace=args.push_grace,
+                     seed=args.seed)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
