@@ -55,6 +55,15 @@ TINY_SKILL = SkillConfig(hidden=(32, 32), latent=8)
 FAST_SIM = SimConfig(substeps=4)
 
 
+
+def saved_progress(train: TrainConfig, skill: SkillConfig | None = None,
+                   sim: SimConfig | None = None) -> dict:
+    """A run's progress.json as `command_flags` and `_data_line` read it (tuples as lists,
+    the way JSON stores them)."""
+    return {"train": json.loads(json.dumps(asdict(train))),
+            "skill": asdict(skill or SkillConfig()), "sim": asdict(sim or SimConfig()),
+            "library_hash": "0123", "iteration": 10}
+
 def test_kl_matches_the_closed_form_and_a_monte_carlo_estimate():
     mean = jnp.array([0.3, -1.2, 0.0])
     log_var = jnp.array([0.2, -0.5, 0.0])
@@ -349,8 +358,7 @@ def test_a_window_is_pushed_again_every_push_every_steps():
     assert pushes(again, -1) == []
     once = replace(again, push_every=0)
     assert pushes(once, 5) == [5] and pushes(once, -1) == []
-    progress = {"train": json.loads(json.dumps(asdict(again))), "skill": asdict(SkillConfig()),
-                "sim": asdict(SimConfig()), "library_hash": "0123", "iteration": 10}
+    progress = saved_progress(again)
     assert " --push-share 0.5 --push-every 30" in command_flags(progress)
     assert "pushes of the pelvis every 30 control steps" in _data_line(progress)
     progress["train"]["push_every"] = 0
@@ -410,10 +418,7 @@ def test_push_scale_multiplies_the_impulse_and_the_card_says_so(library):
                                atol=1e-5)
     unmoved = make_push(base, FAST_SIM, sys)(state, key, jnp.bool_(False))
     np.testing.assert_array_equal(np.asarray(humanoid_qd(unmoved)), np.asarray(bank.qd[5]))
-    progress = {"train": json.loads(json.dumps(asdict(replace(base, push_scale=1.25,
-                                                               push_lead_in=True)))),
-                "skill": asdict(SkillConfig()), "sim": asdict(SimConfig()),
-                "library_hash": "0123", "iteration": 10}
+    progress = saved_progress(replace(base, push_scale=1.25, push_lead_in=True))
     assert " --push-lead-in --push-scale 1.25" in command_flags(progress)
     assert ("every 30 control steps, from the lead-in on, like a hit of the evaluation's "
             "box scaled by 1.25") in _data_line(progress)
@@ -433,8 +438,7 @@ def test_tracking_terms_ramp_back_up_after_each_push():
     once = np.asarray(tracking_share(replace(config, push_every=0), jnp.int32(5), steps))
     np.testing.assert_allclose(once[[4, 5, 8, 35]], [1.0, 0.25, 1.0, 1.0])
     assert float(tracking_share(replace(config, push_grace=0), jnp.int32(5), 5)) == 1.0
-    progress = {"train": json.loads(json.dumps(asdict(config))), "skill": asdict(SkillConfig()),
-                "sim": asdict(SimConfig()), "library_hash": "0123", "iteration": 10}
+    progress = saved_progress(config)
     assert " --push-grace 3" in command_flags(progress)
     assert " --seed" not in command_flags(progress)
     progress["train"]["seed"] = 3
@@ -553,9 +557,7 @@ def test_clip_weights_draw_each_clip_in_proportion(library: MotionLibrary):
 def test_the_card_names_the_clip_weights():
     """A weighted run's card reproduces its weights: the command line and the data line."""
     train_config = replace(TrainConfig(), clips=("walk", "run"), clip_weights=(1.0, 2.5))
-    progress = {"train": json.loads(json.dumps(asdict(train_config))),  # as progress.json
-                "skill": asdict(SkillConfig()), "sim": asdict(SimConfig()),
-                "library_hash": "0123", "iteration": 10}
+    progress = saved_progress(train_config)
     assert command_flags(progress).endswith(" --clips walk run --clip-weights 1 2.5")
     assert "windows drawn by clip in the ratio 1:2.5" in _data_line(progress)
     progress["train"]["clip_weights"] = []
@@ -572,11 +574,9 @@ def test_the_card_s_command_line_parses_back_to_the_run_s_settings():
     train_config = replace(TrainConfig(), window=96, push_share=1.0, push_every=30,
                            push_at="box_hits", seed=3, clips=("walk", "run"),
                            clip_weights=(2.0, 1.0))
-    progress = {"train": json.loads(json.dumps(asdict(train_config))),
-                "skill": asdict(replace(SkillConfig(), balance_feedback=True,
-                                        target_reach_m=0.05)),
-                "sim": asdict(replace(SimConfig(), solver_iterations=8)),
-                "library_hash": "0123", "iteration": 10}
+    progress = saved_progress(train_config,
+                              replace(SkillConfig(), balance_feedback=True, target_reach_m=0.05),
+                              replace(SimConfig(), solver_iterations=8))
     args = parser.parse_args(command_flags(progress).split())
     assert (args.window, args.push_share, args.push_every, args.push_at, args.seed) == (
         96, 1.0, 30, "box_hits", 3)
