@@ -27,6 +27,7 @@ from core.skills.checkpoint import (
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
 from core.skills.references import (
+    after_foot_strikes,
     build_bank,
     load_plans,
     make_start_sampler,
@@ -46,6 +47,7 @@ from core.skills.train import (
     pose_error,
     push_step,
     slow_start,
+    strike_timed_push_step,
     tracking_share,
     train,
 )
@@ -341,6 +343,43 @@ def test_pushes_get_their_share_of_windows_early_enough_to_recover():
     assert pushed.min() == 0 and pushed.max() == 23  # uniform over [0, push_before)
     off = replace(config, push_share=0.0)
     assert all(int(push_step(off, jax.random.PRNGKey(seed))) == -1 for seed in range(20))
+
+
+def test_timed_pushes_come_just_after_a_reference_foot_strikes(library):
+    """The walk's feet strike at frames 18 and 37 of its 38-frame cycle (the right at 37);
+    the frames after them are marked up to `steps` later and never across clips. A timed
+    first push is drawn among the marked steps of its window; untimed, unpushed and
+    strike-less windows keep theirs; the card and its command name the option."""
+    bank = build_bank(library, loop_seconds=3.0, names=("walk", "walk_mirror"))
+    after = after_foot_strikes(bank, 4)
+    walk = np.flatnonzero(after[:91])
+    np.testing.assert_array_equal(walk, [19, 20, 21, 22, 38, 39, 40, 41, 57, 58, 59, 60,
+                                         76, 77, 78, 79])
+    assert not after[91:95].any()  # the mirror's first frames follow no strike of its own
+    assert after_foot_strikes(bank, 1).sum() * 4 == after.sum()
+    config = replace(TrainConfig(), push_share=1.0, push_strike_share=1.0, push_before=24)
+    window = jnp.asarray(after[30:54])  # marked at its steps 8..11
+    steps = {int(strike_timed_push_step(config, jax.random.PRNGKey(seed), jnp.int32(2),
+                                        window)) for seed in range(60)}
+    assert steps == {8, 9, 10, 11}
+    half = replace(config, push_strike_share=0.5)
+    moved = [int(strike_timed_push_step(half, jax.random.PRNGKey(seed), jnp.int32(2), window))
+             != 2 for seed in range(200)]
+    assert 70 <= sum(moved) <= 130
+    assert int(strike_timed_push_step(config, jax.random.PRNGKey(0), jnp.int32(-1),
+                                      window)) == -1
+    assert int(strike_timed_push_step(config, jax.random.PRNGKey(0), jnp.int32(2),
+                                      jnp.zeros(24, bool))) == 2
+    progress = saved_progress(replace(config, push_every=30, push_strike_share=0.5,
+                                      push_after_strike=5))
+    assert " --push-strike-share 0.5 --push-after-strike 5" in command_flags(progress)
+    assert ("50% of the first ones 1-5 control steps after a foot of the reference strikes"
+            in _data_line(progress))
+    sys = load_system(FAST_SIM)
+    with pytest.raises(ValueError, match="strike-timed"):
+        make_rollout_loss(replace(config, push_every=30, push_lead_in=True), TINY_SKILL,
+                          FAST_SIM, sys, SkillCVAE(TINY_SKILL), bank,
+                          normalizer_from_bank(bank))
 
 
 def test_a_window_is_pushed_again_every_push_every_steps():

@@ -106,7 +106,8 @@ TRAIN_FLAGS = {"batch": "--batch", "window": "--window", "truncate_every": "--tr
                "push_share": "--push-share", "push_every": "--push-every",
                "push_at": "--push-at", "push_lead_in": "--push-lead-in",
                "push_scale": "--push-scale", "push_from_front": "--push-from-front",
-               "push_grace": "--push-grace", "seed": "--seed"}
+               "push_grace": "--push-grace", "push_strike_share": "--push-strike-share",
+               "push_after_strike": "--push-after-strike", "seed": "--seed"}
 SKILL_FLAGS = {"action_scale": "--action-scale", "balance_feedback": "--balance-feedback",
                "feedback_on_current": "--feedback-on-current",
                "residual_on_feedforward": "--residual-on-feedforward",
@@ -263,11 +264,14 @@ def _data_line(progress: dict) -> str:
         front = train.get("push_from_front", 0.0)
         fronted = f", {front:.0%} of them from the front" if front else ""
         from_lead_in = ", from the lead-in on," if train.get("push_lead_in") else ""
+        strike = train.get("push_strike_share", 0.0)
+        timed = (f", {strike:.0%} of the first ones 1-{train.get('push_after_strike', 4)} "
+                 "control steps after a foot of the reference strikes" if strike else "")
         grace = train.get("push_grace", 0)
         graced = (f", the tracking terms ramped back up over {grace} control steps after each"
                   if grace else "")
         parts.append(f"{train['push_share']:.0%} of the windows with {pushes}{from_lead_in} "
-                     f"like a hit of the evaluation's box{scaled}{fronted} "
+                     f"like a hit of the evaluation's box{scaled}{fronted}{timed} "
                      f"(core.sim.perturbation.push){graced}")
     return f"- Data: motion library hash {progress['library_hash']} ({'; '.join(parts)})"
 

@@ -21,6 +21,7 @@ from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.easing import eased_clock
 from core.rotations import quat_slerp
+from core.skills.balance import FOOT, STANCE_FOOT_HEIGHT
 from core.skills.observation import LinkState
 from core.skills.tracker import Normalizer, reference_target, sim_features
 
@@ -101,6 +102,23 @@ def load_plans(path: Path) -> tuple[list[Motion], dict]:
         q, lengths, about = data["q"], data["lengths"], json.loads(str(data["about"]))
     pieces = np.split(q.astype(np.float64), np.cumsum(lengths)[:-1])
     return [Motion(f"plan_{i:04d}", p) for i, p in enumerate(pieces)], about
+
+
+def after_foot_strikes(bank: ReferenceBank, steps: int) -> np.ndarray:
+    """(N,) bool: the frames 1..`steps` after a foot of the reference strikes the floor,
+    within the same clip. A foot strikes at the first frame its ankle is below
+    balance.py's `STANCE_FOOT_HEIGHT` after a frame above it. In the walk the right foot
+    strikes at frame 37 of its 38-frame cycle; the tracker is toppled by hits 2-4 frames
+    later, while the weight moves onto that foot (docs/tracker.md, session 46)."""
+    heights = np.asarray(bank.links.pos)[:, [FOOT["left"], FOOT["right"]], 2]
+    down = heights < STANCE_FOOT_HEIGHT
+    clip = np.asarray(bank.clip_id)
+    strike = np.zeros(len(clip), bool)
+    strike[1:] = np.any(down[1:] & ~down[:-1], axis=1) & (clip[1:] == clip[:-1])
+    after = np.zeros_like(strike)
+    for delay in range(1, steps + 1):
+        after[delay:] |= strike[:-delay] & (clip[delay:] == clip[:-delay])
+    return after
 
 
 def window_starts(bank: ReferenceBank, length: int) -> np.ndarray:

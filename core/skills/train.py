@@ -40,6 +40,7 @@ from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, Sk
 from core.skills.observation import LinkState, heading_frame
 from core.skills.references import (
     ReferenceBank,
+    after_foot_strikes,
     build_bank,
     load_plans,
     make_start_sampler,
@@ -140,6 +141,12 @@ class TrainConfig:
     # that the gradient lets a hit body step away from the reference and come back, where
     # the full terms hold it to the reference however it falls. 0 = none.
     push_grace: int = 0
+    # Share of the pushed windows whose first push is timed 1..`push_after_strike` control
+    # steps after a foot of the reference strikes the floor (references.after_foot_strikes),
+    # where the walk is toppled by hits light enough that training at uniform instants does
+    # not teach the recovery (docs/tracker.md, session 47); the rest stay uniform. 0 = off.
+    push_strike_share: float = 0.0
+    push_after_strike: int = 4  # [control steps] the latest timed push after a strike
     pos_weight: float = 1.0  # body position term (public code: 1)
     rot_weight: float = 0.25  # body 6D rotation term (0.25)
     vel_weight: float = 0.08  # body linear velocity term (0.08)
@@ -302,6 +309,18 @@ def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
     return jnp.where(pushed, step, -1)
 
 
+def strike_timed_push_step(config: TrainConfig, key: jax.Array, pushed_at: jax.Array,
+                           after_strike: jax.Array) -> jax.Array:
+    """A pushed window's first push moved, with probability `config.push_strike_share`, to
+    a step drawn uniformly among its first `config.push_before` whose frames follow a foot
+    strike (`after_strike` (push_before,) bool); unpushed windows (-1) and windows with no
+    such frame keep `pushed_at`."""
+    pick_key, step_key = jax.random.split(key)
+    timed = jax.random.uniform(pick_key) < config.push_strike_share
+    step = jax.random.categorical(step_key, jnp.where(after_strike, 0.0, -jnp.inf))
+    return jnp.where(timed & after_strike.any() & (pushed_at >= 0), step, pushed_at)
+
+
 def steps_since_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array
                      ) -> tuple[jax.Array, jax.Array]:
     """(since, pushed): at control step `t` of a window first pushed at `pushed_at` (-1:
@@ -338,8 +357,13 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
     if config.push_lead_in and config.push_every <= 0:
         raise ValueError("push_lead_in keeps the pushes' rhythm into the window: it needs "
                          "push_every > 0")
+    timed_pushes = config.push_share > 0.0 and config.push_strike_share > 0.0
+    if timed_pushes and config.push_lead_in:
+        raise ValueError("strike-timed pushes are timed within the window: push_lead_in "
+                         "would shift them off their frames")
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
     maybe_push = make_push(config, sim_config, sys)
+    after_strike = jnp.asarray(after_foot_strikes(bank, config.push_after_strike))
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
@@ -363,6 +387,11 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
             start = start + steps
             if config.push_lead_in:
                 pushes_from = steps
+        if timed_pushes:
+            key, timed_key = jax.random.split(key)
+            pushed_at = strike_timed_push_step(
+                config, timed_key, pushed_at,
+                jax.lax.dynamic_slice(after_strike, (start,), (config.push_before,)))
         scale = jnp.float32(1.0)
         if config.slow_start_share > 0.0:
             key, slow_key = jax.random.split(key)
@@ -641,6 +670,12 @@ def argument_parser() -> argparse.ArgumentParser:
     parser.add_argument("--push-grace", type=int, default=TrainConfig.push_grace,
                         help="control steps after each push over which the tracking terms "
                              "ramp back up from 1 / (N + 1) (0: none)")
+    parser.add_argument("--push-strike-share", type=float,
+                        default=TrainConfig.push_strike_share,
+                        help="share of the pushed windows whose first push comes 1..N control "
+                             "steps after a foot of the reference strikes the floor")
+    parser.add_argument("--push-after-strike", type=int, default=TrainConfig.push_after_strike,
+                        help="N of --push-strike-share [control steps]")
     parser.add_argument("--seed", type=int, default=TrainConfig.seed,
                         help="PRNG seed of the initial weights, the warm start and the windows "
                              "(another seed reruns a recipe to see how much runs differ)")
@@ -691,7 +726,8 @@ def main(argv: list[str] | None = None) -> None:
                      push_every=args.push_every, push_at=args.push_at,
                      push_lead_in=args.push_lead_in, push_scale=args.push_scale,
                      push_from_front=args.push_from_front, push_grace=args.push_grace,
-                     seed=args.seed)
+                     push_strike_share=args.push_strike_share,
+                     push_after_strike=args.push_after_strike, seed=args.seed)
     skill = replace(SkillConfig(), hidden=tuple(args.hidden), action_scale=args.action_scale,
                     balance_feedback=args.balance_feedback,
                     feedback_on_current=args.feedback_on_current,
