@@ -26,6 +26,13 @@ from core.skills.checkpoint import (
 )
 from core.skills.model import SkillConfig, SkillCVAE, kl_to_standard_normal, reparameterize
 from core.skills.observation import STATE_SIZE, LinkState, observe
+from core.skills.push_schedule import (
+    is_push,
+    make_push,
+    push_step,
+    strike_timed_push_step,
+    tracking_share,
+)
 from core.skills.references import (
     after_foot_strikes,
     build_bank,
@@ -39,16 +46,11 @@ from core.skills.train import (
     argument_parser,
     balance_error,
     init_params,
-    is_push,
     make_lead_in,
     make_optimizer,
-    make_push,
     make_rollout_loss,
     pose_error,
-    push_step,
     slow_start,
-    strike_timed_push_step,
-    tracking_share,
     train,
 )
 from core.skills.warm_start import warm_start

@@ -32,12 +32,18 @@ from core.checkpoint import drop_log_after, load_json, save_json
 from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
-from core.rotations import heading_angle, quat_rotate, rotation_6d
+from core.rotations import quat_rotate, rotation_6d
 from core.sim.falls import HEAD, body_error
-from core.sim.perturbation import BOX_HIT_LINKS, PushConfig, push, random_impulse, random_link
 from core.sim.simulator import SimConfig, humanoid_q, humanoid_qd, init, load_system
 from core.skills.model import SIM_INPUT_SIZE, TARGET_INPUT_SIZE, SkillConfig, SkillCVAE
 from core.skills.observation import LinkState, heading_frame
+from core.skills.push_schedule import (
+    is_push,
+    make_push,
+    push_step,
+    strike_timed_push_step,
+    tracking_share,
+)
 from core.skills.references import (
     ReferenceBank,
     after_foot_strikes,
@@ -221,32 +227,6 @@ def demo_replay(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any
     return jax.tree.map(lambda r, s: jnp.where(reset, r, s), ref_state, state), reset
 
 
-def make_push(config: TrainConfig, sim_config: SimConfig, sys: Any):
-    """maybe_push(state, key, now) -> state: the state hit by an impulse like a box's
-    (`config.push_at` says where, `config.push_scale` how hard) when `now`, else as it is."""
-    at_box_hits = config.push_at == "box_hits"
-    base = PushConfig(links=BOX_HIT_LINKS) if at_box_hits else PushConfig()
-    pushes = replace(base, min_impulse=base.min_impulse * config.push_scale,
-                     max_impulse=base.max_impulse * config.push_scale,
-                     from_front_share=config.push_from_front)
-
-    def pushed(state: Any, key: jax.Array) -> Any:
-        link = 0
-        if at_box_hits:  # pelvis runs draw what they drew before
-            key, link_key = jax.random.split(key)
-            link = random_link(pushes, link_key)
-        heading = heading_angle(humanoid_q(state)[3:7])  # the pelvis's (wxyz)
-        return push(sim_config, sys, state, random_impulse(pushes, key, heading), link)
-
-    def maybe_push(state: Any, key: jax.Array, now: jax.Array) -> Any:
-        # A branch, not a select: the windows run one after another (lax.map), so the
-        # push's mass-matrix solve (and the link's draw) is paid once per push, not every
-        # step.
-        return jax.lax.cond(now, pushed, lambda s, _: s, state, key)
-
-    return maybe_push
-
-
 def make_lead_in(config: TrainConfig, sim_config: SimConfig, sys: Any, model: SkillCVAE,
                  bank: ReferenceBank, norm: Normalizer):
     """lead_in(params, key, start, state, pushed_at) -> (state, steps): the policy's own
@@ -297,57 +277,6 @@ def slow_start(config: TrainConfig, sim_config: SimConfig, sys: Any, state: Any,
     slowed = jax.random.uniform(pick_key) < config.slow_start_share
     scale = jnp.where(slowed, jax.random.uniform(scale_key), 1.0)
     return init(sim_config, sys, humanoid_q(state), humanoid_qd(state) * scale), scale
-
-
-def push_step(config: TrainConfig, key: jax.Array) -> jax.Array:
-    """The control step at which a window is first pushed, counted from the window's start
-    (from its lead-in's with `config.push_lead_in`): uniform in [0, `config.push_before`)
-    with probability `config.push_share`, else -1 (never)."""
-    pick_key, step_key = jax.random.split(key)
-    pushed = jax.random.uniform(pick_key) < config.push_share
-    step = jax.random.randint(step_key, (), 0, config.push_before)
-    return jnp.where(pushed, step, -1)
-
-
-def strike_timed_push_step(config: TrainConfig, key: jax.Array, pushed_at: jax.Array,
-                           after_strike: jax.Array) -> jax.Array:
-    """A pushed window's first push moved, with probability `config.push_strike_share`, to
-    a step drawn uniformly among its first `config.push_before` whose frames follow a foot
-    strike (`after_strike` (push_before,) bool); unpushed windows (-1) and windows with no
-    such frame keep `pushed_at`."""
-    pick_key, step_key = jax.random.split(key)
-    timed = jax.random.uniform(pick_key) < config.push_strike_share
-    step = jax.random.categorical(step_key, jnp.where(after_strike, 0.0, -jnp.inf))
-    return jnp.where(timed & after_strike.any() & (pushed_at >= 0), step, pushed_at)
-
-
-def steps_since_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array
-                     ) -> tuple[jax.Array, jax.Array]:
-    """(since, pushed): at control step `t` of a window first pushed at `pushed_at` (-1:
-    never), the steps since its latest push (pushes every `config.push_every` steps after
-    the first; 0: the first only), and whether any push has come yet."""
-    since = t - pushed_at
-    if config.push_every > 0:
-        since = since % config.push_every
-    return since, (pushed_at >= 0) & (t >= pushed_at)
-
-
-def is_push(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
-    """Whether control step `t` of a window first pushed at `pushed_at` (-1: never) pushes:
-    the first push, then one every `config.push_every` steps (0: the first only)."""
-    since, pushed = steps_since_push(config, pushed_at, t)
-    return pushed & (since == 0)
-
-
-def tracking_share(config: TrainConfig, pushed_at: jax.Array, t: jax.Array) -> jax.Array:
-    """() the weight of the tracking terms at step `t` of the push schedule (`is_push`'s
-    steps): (since + 1) / (push_grace + 1) for the `push_grace` steps after a push at
-    `since` steps back, 1 elsewhere and with no grace."""
-    if config.push_grace <= 0:
-        return jnp.float32(1.0)
-    since, pushed = steps_since_push(config, pushed_at, t)
-    return jnp.where(pushed & (since < config.push_grace),
-                     (since + 1) / (config.push_grace + 1), 1.0)
 
 
 def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimConfig, sys: Any,
