@@ -149,8 +149,9 @@ class TrainConfig:
     push_grace: int = 0
     # Share of the pushed windows whose first push is timed 1..`push_after_strike` control
     # steps after a foot of the reference strikes the floor (references.after_foot_strikes),
-    # where the walk is toppled by hits light enough that training at uniform instants does
-    # not teach the recovery (docs/tracker.md, session 47); the rest stay uniform. 0 = off.
+    # where the walk is toppled by light hits (docs/tracker.md, session 46); the rest stay
+    # uniform. Measured: closer tracking of the walking clips, the falls as before (session
+    # 47). 0 = off.
     push_strike_share: float = 0.0
     push_after_strike: int = 4  # [control steps] the latest timed push after a strike
     pos_weight: float = 1.0  # body position term (public code: 1)
@@ -292,7 +293,8 @@ def make_rollout_loss(config: TrainConfig, skill: SkillConfig, sim_config: SimCo
                          "would shift them off their frames")
     lead_in = make_lead_in(config, sim_config, sys, model, bank, norm)
     maybe_push = make_push(config, sim_config, sys)
-    after_strike = jnp.asarray(after_foot_strikes(bank, config.push_after_strike))
+    if timed_pushes:
+        after_strike = jnp.asarray(after_foot_strikes(bank, config.push_after_strike))
 
     def rollout_loss(params: Any, key: jax.Array, start: jax.Array):
         noise_key, lead_key, key = jax.random.split(key, 3)
