@@ -108,8 +108,9 @@ def after_foot_strikes(bank: ReferenceBank, steps: int) -> np.ndarray:
     """(N,) bool: the frames 1..`steps` after a foot of the reference strikes the floor,
     within the same clip. A foot strikes at the first frame its ankle is below
     balance.py's `STANCE_FOOT_HEIGHT` after a frame above it. In the walk the right foot
-    strikes at frame 37 of its 38-frame cycle; the tracker is toppled by hits 2-4 frames
-    later, while the weight moves onto that foot (docs/tracker.md, session 46)."""
+    strikes at frame 37 of its 38-frame cycle; the tracker is toppled by hits 2-3 frames
+    later in its first strides, while the weight moves onto that foot (docs/tracker.md,
+    sessions 46-47)."""
     heights = np.asarray(bank.links.pos)[:, [FOOT["left"], FOOT["right"]], 2]
     down = heights < STANCE_FOOT_HEIGHT
     clip = np.asarray(bank.clip_id)
