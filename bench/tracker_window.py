@@ -25,7 +25,8 @@ from core.data.library import load_library
 from core.sim.simulator import load_system
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.references import build_bank
-from core.skills.train import TrainConfig, make_rollout_loss
+from core.skills.train_config import TrainConfig
+from core.skills.window_loss import make_rollout_loss
 
 
 def main() -> None:

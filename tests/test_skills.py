@@ -41,19 +41,16 @@ from core.skills.references import (
     normalizer_from_bank,
     window_starts,
 )
-from core.skills.train import (
-    TrainConfig,
-    argument_parser,
+from core.skills.train import init_params, make_optimizer, train
+from core.skills.train_config import TrainConfig, argument_parser
+from core.skills.warm_start import warm_start
+from core.skills.window_loss import (
     balance_error,
-    init_params,
     make_lead_in,
-    make_optimizer,
     make_rollout_loss,
     pose_error,
     slow_start,
-    train,
 )
-from core.skills.warm_start import warm_start
 
 TINY_SKILL = SkillConfig(hidden=(32, 32), latent=8)
 FAST_SIM = SimConfig(substeps=4)

@@ -21,6 +21,7 @@ from core.skills.average import average_command
 from core.skills.governor import governor_command
 from core.skills.model import SkillConfig, SkillCVAE
 from core.skills.tracker import Normalizer
+from core.skills.train_config import TrainConfig
 
 # The server's tracker and every bench's default: the locomotion tracker trained with every
 # window pushed every second where the boxes land, then at a lower learning rate, then with
@@ -119,10 +120,6 @@ SIM_FLAGS = {"substeps": "--substeps", "solver_iterations": "--solver-iterations
 def command_flags(progress: dict) -> str:
     """The flags that reproduce a run's settings where they differ from the defaults, and the
     checkpoint it was started from (" --init-from DIR"), for the card's command line."""
-    # Imported here: the server loads this module for `load_tracker`, and the training
-    # module (library, warm start, optimiser) is only needed when exporting.
-    from core.skills.train import TrainConfig
-
     def flag_text(flag: str, value: float | bool | str) -> str:
         if isinstance(value, bool):
             return f" {flag}"

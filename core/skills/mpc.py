@@ -34,7 +34,7 @@ from core.sim.falls import body_error, has_fallen
 from core.sim.simulator import SimConfig, control_step, init, link_frames
 from core.skills.balance import balance_feedback
 from core.skills.tracker import TrackTarget, pd_feedforward_targets, sim_link_state
-from core.skills.train import pose_error
+from core.skills.window_loss import pose_error
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class MPCConfig:
     max_grad_norm: float = 1.0  # gradient clipping per Adam step (contact spikes)
     offset_weight: float = 1e-3  # cost per mean squared offset [1/rad^2], keeps them small
     position_weight: float = 1.0  # cost per metre of mean world body-position error
-    pose_weight: float = 0.0  # cost per metre of pelvis-relative pose error (train.pose_error)
+    pose_weight: float = 0.0  # cost per metre of pelvis-relative pose error (pose_error)
 
 
 class MPCResult(NamedTuple):

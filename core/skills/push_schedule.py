@@ -4,13 +4,13 @@ its tracking terms count after a push (docs/tracker.md, Training list item 10).
 A pushed window is hit by an impulse like one of the evaluation's box hits
 (core.sim.perturbation.push), first at a drawn step (`push_step`, optionally moved to just
 after a reference foot strike, `strike_timed_push_step`), then every `push_every` steps
-(`is_push`). Every function reads its settings from a `core.skills.train.TrainConfig`.
+(`is_push`). Every function reads its settings from a `core.skills.train_config.TrainConfig`.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -18,9 +18,7 @@ import jax.numpy as jnp
 from core.rotations import heading_angle
 from core.sim.perturbation import BOX_HIT_LINKS, PushConfig, push, random_impulse, random_link
 from core.sim.simulator import SimConfig, humanoid_q
-
-if TYPE_CHECKING:
-    from core.skills.train import TrainConfig
+from core.skills.train_config import TrainConfig
 
 
 def make_push(config: TrainConfig, sim_config: SimConfig, sys: Any):
