@@ -102,6 +102,15 @@ def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float
     return (step > 0) & (step % period == 0)
 
 
+def throw_on_schedule(config: PerturbationConfig, sim: SimConfig, sys: Any, state: Any,
+                      step: jax.Array, key: jax.Array) -> Any:
+    """The state before control step `step` of a rollout with boxes thrown: the box relaunched
+    at the pelvis on a throw step (`key` aims it), parked once it has landed."""
+    state = jax.lax.cond(is_throw_step(config, step, sim.control_hz),
+                         lambda s: launch(sim, sys, s, config, key), lambda s: s, state)
+    return park_if_landed(sim, sys, state)
+
+
 # Where the evaluation's boxes hit a walking character: the link whose origin is nearest the
 # box's centre when its velocity jumps, over 212 first hits after a throw (4 locomotion
 # clips, 10 seeds each, tracker locomotion_push_every; `bench.box_hits`, docs/tracker.md

@@ -21,7 +21,7 @@ from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, is_throw_step, launch, park_if_landed
+from core.sim.perturbation import PerturbationConfig, throw_on_schedule
 from core.sim.simulator import control_step, humanoid_state, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
 from core.skills.observation import LinkState
@@ -56,11 +56,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
             state, key = carry
             if perturbation is not None:
                 key, throw_key = jax.random.split(key)
-                state = jax.lax.cond(
-                    is_throw_step(perturbation, t, sim_config.control_hz),
-                    lambda s: launch(sim_config, sys, s, perturbation, throw_key),
-                    lambda s: s, state)
-                state = park_if_landed(sim_config, sys, state)
+                state = throw_on_schedule(perturbation, sim_config, sys, state, t, throw_key)
             target = jax.tree.map(lambda x: x[t + 1], ref)
             state, _ = track(sim_config, sys, tracker.model, tracker.params, tracker.norm,
                              state, target, None, assist)
@@ -99,9 +95,11 @@ class ClipEvaluator:
     """Tracks library clips with one compiled rollout (with or without thrown boxes)."""
 
     def __init__(self, tracker: LoadedTracker, perturbation: PerturbationConfig | None = None,
-                 assist: AssistConfig = NO_ASSIST):
+                 assist: AssistConfig = NO_ASSIST, rollout: Callable[..., jax.Array] | None = None):
+        """`rollout`: one with `make_rollout`'s signature to use instead of the tracker's
+        own (e.g. `core.skills.arbiter.make_arbitrated_rollout`'s)."""
         self.frames = round(EVAL_SECONDS * 30) + 1
-        self.rollout = make_rollout(tracker, perturbation, assist)
+        self.rollout = rollout or make_rollout(tracker, perturbation, assist)
         # Each clip's reference is built once, whatever the starts and seeds: a pinned one
         # (leg IK over every frame) takes 0.6 s, a third of the 10 s rollout it feeds.
         self._references: dict[tuple[int, str, Any], tuple[Any, int]] = {}
@@ -176,9 +174,11 @@ def random_skills(tracker: LoadedTracker, runs: int = 10, seconds: float = 5.0,
     return {"runs": runs, "seconds": seconds, "fall_rate": falls / runs, "finite": finite}
 
 
-def tracking_speed(tracker: LoadedTracker, library: MotionLibrary) -> dict[str, float]:
-    """Compile time and wall time to track 1 s (30 control steps) of walk, one character."""
-    rollout = make_rollout(tracker, None)
+def tracking_speed(tracker: LoadedTracker, library: MotionLibrary,
+                   rollout: Callable[..., jax.Array] | None = None) -> dict[str, float]:
+    """Compile time and wall time to track 1 s (30 control steps) of walk, one character,
+    by the tracker's own rollout or by `rollout` (with `make_rollout`'s signature)."""
+    rollout = rollout or make_rollout(tracker, None)
     (q, qd, ref), _ = reference(library, "walk", 31)  # 30 control steps
     key = jax.random.PRNGKey(0)
     start = time.perf_counter()
