@@ -12,6 +12,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
 	train-locomotion-world-weight8 train-locomotion-averaged govern-locomotion \
+	arbitrate-locomotion \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -231,6 +232,12 @@ train-tracker: $(INSTALLED)
 govern-locomotion: $(INSTALLED)
 	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_governed \
 		checkpoints/locomotion_averaged
+
+# The look-ahead arbiter over four trained trackers (core/skills/arbiter.py; trains nothing).
+arbitrate-locomotion: $(INSTALLED)
+	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_arbitrated --horizon 30 \
+		--trigger-error-m 0.08 checkpoints/locomotion_governed checkpoints/locomotion_3h_lowered \
+		checkpoints/locomotion_world_weight8 checkpoints/locomotion_3h_continued
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then

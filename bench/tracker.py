@@ -6,8 +6,10 @@ from standing; tracking cost. Fall times of single rollouts are chaotic in the s
 (docs/tracker.md, session 7): `--starts N` also tracks each locomotion clip from N - 1
 first frames with 0.01 rad of joint noise and reports the mean first fall over all starts
 (a run that stays up counts its length). `--pin-feet` tracks every clip with its stance feet
-pinned (`core.data.foot_contact.pin_feet`) instead of as captured. Prints a table; with
---json the last line is one JSON object. Results are recorded in docs/tracker.md.
+pinned (`core.data.foot_contact.pin_feet`) instead of as captured. `--tracker` may name an
+arbitrated tracker (`core.skills.arbiter`): every rollout then runs the arbiter, and the
+random skills are its first candidate's. Prints a table; with --json the last line is one
+JSON object. Results are recorded in docs/tracker.md.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,7 @@ from core.cpu_cores import add_cpu_cores_option, available_cores, parse_cores, p
 from core.data.foot_contact import pin_feet
 from core.data.library import load_library
 from core.sim.perturbation import PerturbationConfig
+from core.skills.arbiter import is_arbiter, load_arbiter, make_arbitrated_rollout
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import (
     LOCOMOTION,
@@ -67,7 +71,19 @@ def main() -> None:
     args = parser.parse_args()
     pin_to_cores(parse_cores(args.cpu_cores))
     start = time.perf_counter()
-    tracker = load_tracker(args.tracker)
+    arbiter = None
+    if is_arbiter(args.tracker):
+        trackers, candidates, arbiter = load_arbiter(args.tracker)
+        tracker = trackers[0]
+    else:
+        tracker = load_tracker(args.tracker)
+
+    def rollout(perturbation: PerturbationConfig | None):
+        """The arbiter's rollout, or None for the tracker's own (`ClipEvaluator`'s)."""
+        if arbiter is None:
+            return None
+        return make_arbitrated_rollout(candidates, arbiter, perturbation)
+
     library = load_library()
     names = library.base_names if args.quick else library.names
     if args.clips:
@@ -83,7 +99,7 @@ def main() -> None:
         print(f"{name:28s} mean {r['mean_error_m']:.3f} m  max {r['max_error_m']:.3f} m  "
               f"{fall}", flush=True)
 
-    plain = ClipEvaluator(tracker)
+    plain = ClipEvaluator(tracker, rollout=rollout(None))
     per_clip = {}
     for name in names:
         per_clip[name] = plain.run(library, name, transform=transform)
@@ -97,7 +113,8 @@ def main() -> None:
         if args.starts > 1:
             print(f"{name:28s} first falls {np.round(first_falls[name], 2).tolist()} s",
                   flush=True)
-    perturbed_eval = ClipEvaluator(tracker, PerturbationConfig())
+    perturbed_eval = ClipEvaluator(tracker, PerturbationConfig(),
+                                   rollout=rollout(PerturbationConfig()))
     perturbed = {}
     for clip in (c for c in LOCOMOTION if args.clips is None or c in names):
         perturbed[clip] = perturbed_summary(
@@ -121,9 +138,10 @@ def main() -> None:
             if perturbed else None),
         "perturbed": perturbed,
         "random_skills": random_skills(tracker),
-        **tracking_speed(tracker, library),
+        **tracking_speed(tracker, library, rollout(None)),
         "per_clip": per_clip,
         "iterations": tracker.info.get("iteration"),
+        "arbiter": None if arbiter is None else asdict(arbiter),
         "quick": args.quick,
         "clips": list(names),
         "pinned_feet": args.pin_feet,

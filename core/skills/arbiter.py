@@ -1,0 +1,253 @@
+"""A look-ahead arbiter: candidate controllers simulated ahead, the one that stays closest kept.
+
+After a box hits the walking character, the tracker either walks on or falls seconds later
+(docs/tracker.md, sessions 41-47), and which controller survives a given hit differs from
+tracker to tracker. The simulation is the character's world, so it can serve as its own
+model: whenever the body is off its reference by more than `trigger_error_m`, each candidate
+(a tracker's weights with its governor reach) is simulated `horizon` control steps ahead from
+the present state, tracking the same reference, and the one whose look-ahead ends nearest
+the reference (a fall counting as far) runs the next `hold` steps. Below the trigger the
+first candidate runs alone and nothing is simulated ahead, so undisturbed tracking costs
+what it did.
+
+What the look-ahead knows: the present state of the world, a box in flight included, and the
+reference ahead (the plan); not the boxes thrown later (the evaluation throws them from
+outside the simulation, `core.sim.perturbation.launch`).
+
+An arbitrated tracker is a directory with `arbiter.json` (the config and the candidates'
+checkpoint directories, relative to it) and a card, written by
+
+    .venv/bin/python -m core.skills.arbiter --out DIR [--horizon 20 ...] CANDIDATE ...
+
+and read by `load_arbiter`; `bench.tracker --tracker DIR` evaluates it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from core.checkpoint import load_json, save_json
+from core.sim.falls import body_error, has_fallen
+from core.sim.perturbation import PerturbationConfig, throw_on_schedule
+from core.sim.simulator import SimConfig, control_step, humanoid_state, load_system
+from core.skills.checkpoint import LoadedTracker, load_tracker
+from core.skills.governor import governed_target
+from core.skills.tracker import TrackTarget, policy, sim_link_state
+
+UNGOVERNED_REACH_M = 1e3  # [m] a reach no target is ever that far from: the governor is off
+
+
+@dataclass(frozen=True)
+class ArbiterConfig:
+    """When and how far candidates are simulated ahead."""
+
+    horizon: int = 20  # control steps each candidate is simulated ahead (30 per second)
+    hold: int = 5  # control steps a choice runs before the next one is made
+    trigger_error_m: float = 0.05  # [m] body error above which candidates are compared
+    # [m] what a fall within the look-ahead adds to its score (the head more than 0.5 m below
+    # the reference's: core/sim/falls.py): more than any error a standing body reaches
+    fall_penalty_m: float = 10.0
+
+
+class Candidates:
+    """Trackers' weights stacked along a leading axis (K, ...) with their governor reaches
+    (K,) [m]; candidate 0 is the one that runs undisturbed. Every candidate must share one
+    network shape and one simulation setting."""
+
+    def __init__(self, trackers: list[LoadedTracker]):
+        if not trackers:
+            raise ValueError("an arbiter needs at least one candidate")
+        first = trackers[0]
+        shapes = jax.tree.map(jnp.shape, first.params)
+        for tracker in trackers[1:]:
+            if jax.tree.map(jnp.shape, tracker.params) != shapes:
+                raise ValueError("candidates must share one network shape")
+            if tracker.sim_config != first.sim_config:
+                raise ValueError("candidates must share one simulation setting")
+            if (replace(tracker.skill_config, target_reach_m=None)
+                    != replace(first.skill_config, target_reach_m=None)):
+                raise ValueError("candidates may differ only in weights and governor reach")
+        # One ungoverned module for all: each candidate's reach is applied as data.
+        self.model = first.model.clone(config=replace(first.skill_config, target_reach_m=None))
+        self.sim_config = first.sim_config
+        self.params = jax.tree.map(lambda *x: jnp.stack(x), *[t.params for t in trackers])
+        self.norm = jax.tree.map(lambda *x: jnp.stack(x), *[t.norm for t in trackers])
+        self.reach = jnp.asarray([UNGOVERNED_REACH_M if t.skill_config.target_reach_m is None
+                                  else t.skill_config.target_reach_m for t in trackers],
+                                 jnp.float32)
+
+    def __len__(self) -> int:
+        return int(self.reach.shape[0])
+
+    def pd_targets(self, index: jax.Array, state: Any, target: TrackTarget) -> jax.Array:
+        """(28,) [rad] candidate `index`'s PD targets for tracking `target` from `state`."""
+        params, norm = jax.tree.map(lambda x: x[index], (self.params, self.norm))
+        governed = governed_target(target, sim_link_state(state).pos[0], self.reach[index])
+        return policy(self.model, params, norm, state, governed, None).pd_targets
+
+
+def look_ahead_scores(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig,
+                      sys: Any, state: Any, ahead: TrackTarget) -> jax.Array:
+    """(K,) [m] each candidate's score from `state` over the reference entries `ahead`
+    (horizon, ...): its body error at the look-ahead's last step, plus `fall_penalty_m` if
+    it fell on the way. Lower is better."""
+
+    def simulate(index: jax.Array) -> jax.Array:
+        def step(state, target):
+            targets = candidates.pd_targets(index, state, target)
+            state = control_step(sim_config, sys, state, targets)
+            return state, sim_link_state(state).pos
+
+        _, pos = jax.lax.scan(step, state, ahead)
+        ref = ahead.links.pos
+        fell = jnp.any(has_fallen(pos, ref))
+        last = body_error(pos[-1], ref[-1])
+        return jnp.where(jnp.isfinite(last), last, jnp.inf) + config.fall_penalty_m * fell
+
+    # One after another (lax.map), not vmapped: batched, each candidate pays for the others'
+    # contact-solver work and selects (2.3 times slower on the walk with boxes, as measured
+    # in training too).
+    return jax.lax.map(simulate, jnp.arange(len(candidates)))
+
+
+def choose(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig, sys: Any,
+           state: Any, ref: TrackTarget, t: jax.Array, chosen: jax.Array,
+           hold_left: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The candidate to run at step `t` of the time-major reference `ref` (padded `horizon`
+    entries past the last step), the steps left before the next choice, and whether
+    candidates were simulated ahead. A choice is due when the last one's `hold` is over; it
+    compares candidates only if the body is then off the reference of the present frame
+    (`ref.links` at `t`) by more than the trigger and has not fallen, and falls back to
+    candidate 0 otherwise (a branch: the look-ahead is paid only when it is made)."""
+    due = hold_left <= 0
+    pos, ref_pos = sim_link_state(state).pos, ref.links.pos[t]
+    # Nothing is compared once the body has fallen: no candidate gets it up again.
+    compare = (due & (body_error(pos, ref_pos) > config.trigger_error_m)
+               & ~has_fallen(pos, ref_pos))
+    ahead = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, t + 1, config.horizon), ref)
+
+    def best() -> jax.Array:
+        scores = look_ahead_scores(config, candidates, sim_config, sys, state, ahead)
+        return jnp.argmin(scores).astype(jnp.int32)
+
+    best = jax.lax.cond(compare, best, lambda: jnp.int32(0))
+    chosen = jnp.where(due, best, chosen)
+    hold_left = jnp.where(due, config.hold, hold_left) - 1
+    return chosen, hold_left, compare
+
+
+def pad_reference(ref: TrackTarget, extra: int) -> TrackTarget:
+    """`ref` (T, ...) with its last entry repeated `extra` times (T + extra, ...), so that a
+    look-ahead from the last steps has a reference to follow (a clip's end holds still)."""
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]), ref)
+
+
+def make_arbitrated_rollout(candidates: Candidates, config: ArbiterConfig,
+                            perturbation: PerturbationConfig | None, record_choice: bool = False):
+    """jit-compiled rollout(q0 (35,), qd0 (34,), ref TrackTarget (T+1, ...), key) -> simulated
+    link positions (T, 13, 3) [m], as `core.skills.evaluate.make_rollout`'s with the arbiter
+    choosing the controller; with `record_choice` also the candidate run at each step (T,)
+    and whether candidates were simulated ahead there (T,) bool."""
+    sim_config = replace(candidates.sim_config, projectile=perturbation is not None)
+    sys = load_system(sim_config)
+
+    @jax.jit
+    def rollout(q0: jax.Array, qd0: jax.Array, ref: TrackTarget, key: jax.Array):
+        steps = ref.joints.shape[0] - 1
+        padded = pad_reference(ref, config.horizon)
+
+        def step(carry, t):
+            state, key, chosen, hold_left = carry
+            if perturbation is not None:
+                key, throw_key = jax.random.split(key)
+                state = throw_on_schedule(perturbation, sim_config, sys, state, t, throw_key)
+            chosen, hold_left, compared = choose(config, candidates, sim_config, sys, state,
+                                                 padded, t, chosen, hold_left)
+            target = jax.tree.map(lambda x: x[t + 1], padded)
+            state = control_step(sim_config, sys, state,
+                                 candidates.pd_targets(chosen, state, target))
+            out = (sim_link_state(state).pos, chosen, compared)
+            return (state, key, chosen, hold_left), out if record_choice else out[0]
+
+        start = (humanoid_state(sim_config, sys, q0, qd0), key, jnp.int32(0), jnp.int32(0))
+        _, out = jax.lax.scan(step, start, jnp.arange(steps))
+        return out
+
+    return rollout
+
+
+ARBITER_FILE = "arbiter.json"
+
+
+def is_arbiter(directory: Path) -> bool:
+    """Whether `directory` holds an arbitrated tracker (else a plain checkpoint)."""
+    return (directory / ARBITER_FILE).exists()
+
+
+def arbiter_command(out: Path | str, candidates: list[Path] | list[str],
+                    config: ArbiterConfig) -> str:
+    """The command line that writes the arbitrated tracker `out` (its card quotes it)."""
+    flags = "".join(f" --{name.replace('_', '-')} {value:g}"
+                    for name, value in asdict(config).items()
+                    if value != getattr(ArbiterConfig(), name))
+    return (f".venv/bin/python -m core.skills.arbiter --out {out}{flags} "
+            + " ".join(str(c) for c in candidates))
+
+
+def save_arbiter(out: Path, candidates: list[Path], config: ArbiterConfig) -> None:
+    """Write `out`/arbiter.json (the candidates' directories relative to `out`) and a card."""
+    trackers = [load_tracker(c) for c in candidates]
+    Candidates(trackers)  # refuses candidates that cannot be stacked before anything is written
+    out.mkdir(parents=True, exist_ok=True)
+    save_json(out / ARBITER_FILE, {
+        "config": asdict(config),
+        "candidates": [os.path.relpath(c.resolve(), out.resolve()) for c in candidates]})
+    card = ["# Skill tracker: a look-ahead arbiter over trained trackers", "",
+            "No weights of its own: the candidates below, each a trained tracker checkpoint, "
+            "are simulated ahead whenever the body is off its reference, and the one that "
+            "stays closest runs (core/skills/arbiter.py).", "",
+            f"- Command: `{arbiter_command(out, candidates, config)}`",
+            f"- Settings: {settings_text(config)}",
+            "- Candidates (the first runs undisturbed): "
+            + ", ".join(f"`{c}` ({t.info['wall_seconds'] / 3600:.2f} h of optimiser time)"
+                        for c, t in zip(candidates, trackers, strict=True)),
+            "- Evaluation: see docs/tracker.md (`.venv/bin/python -m bench.tracker --tracker "
+            f"{out}`)."]
+    (out / "card.md").write_text("\n".join(card) + "\n")
+
+
+def settings_text(config: ArbiterConfig) -> str:
+    """'horizon 20, hold 5, ...': the config for a card."""
+    return ", ".join(f"{name} {value:g}" for name, value in asdict(config).items())
+
+
+def load_arbiter(directory: Path) -> tuple[list[LoadedTracker], Candidates, ArbiterConfig]:
+    """The candidates' trackers (the first is the one that runs undisturbed), them stacked,
+    and the config of the arbitrated tracker in `directory`."""
+    data = load_json(directory / ARBITER_FILE)
+    trackers = [load_tracker(directory / c) for c in data["candidates"]]
+    return trackers, Candidates(trackers), ArbiterConfig(**data["config"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="directory to write")
+    for name, value in asdict(ArbiterConfig()).items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    parser.add_argument("candidates", type=Path, nargs="+",
+                        help="tracker checkpoint directories, the undisturbed one first")
+    args = parser.parse_args(argv)
+    config = ArbiterConfig(**{name: getattr(args, name) for name in asdict(ArbiterConfig())})
+    save_arbiter(args.out, args.candidates, config)
+    print(f"wrote an arbiter over {len(args.candidates)} trackers to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
