@@ -17,7 +17,7 @@ outside the simulation, `core.sim.perturbation.launch`).
 An arbitrated tracker is a directory with `arbiter.json` (the config and the candidates'
 checkpoint directories, relative to it) and a card, written by
 
-    .venv/bin/python -m core.skills.arbiter --out DIR [--horizon 20 ...] CANDIDATE ...
+    .venv/bin/python -m core.skills.arbiter --out DIR [--horizon 30 ...] CANDIDATE ...
 
 and read by `load_arbiter`; `bench.tracker --tracker DIR` evaluates it.
 """
@@ -48,9 +48,13 @@ UNGOVERNED_REACH_M = 1e3  # [m] a reach no target is ever that far from: the gov
 class ArbiterConfig:
     """When and how far candidates are simulated ahead."""
 
-    horizon: int = 20  # control steps each candidate is simulated ahead (30 per second)
+    horizon: int = 30  # control steps each candidate is simulated ahead (1 s)
     hold: int = 5  # control steps a choice runs before the next one is made
-    trigger_error_m: float = 0.05  # [m] body error above which candidates are compared
+    # [m] body error above which candidates are compared: above the walking clips' errors
+    # without boxes (0.077 m at most, at the walk's start), so that undisturbed tracking
+    # simulates nothing ahead; at 0.05 m the walk's first second cost 0.86 s instead of
+    # 0.05 s (docs/tracker.md, session 48).
+    trigger_error_m: float = 0.08
     # [m] what a fall within the look-ahead adds to its score (the head more than 0.5 m below
     # the reference's: core/sim/falls.py): more than any error a standing body reaches
     fall_penalty_m: float = 10.0
@@ -133,11 +137,11 @@ def choose(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig,
                & ~has_fallen(pos, ref_pos))
     ahead = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, t + 1, config.horizon), ref)
 
-    def best() -> jax.Array:
+    def nearest() -> jax.Array:
         scores = look_ahead_scores(config, candidates, sim_config, sys, state, ahead)
         return jnp.argmin(scores).astype(jnp.int32)
 
-    best = jax.lax.cond(compare, best, lambda: jnp.int32(0))
+    best = jax.lax.cond(compare, nearest, lambda: jnp.int32(0))
     chosen = jnp.where(due, best, chosen)
     hold_left = jnp.where(due, config.hold, hold_left) - 1
     return chosen, hold_left, compare
@@ -224,7 +228,7 @@ def save_arbiter(out: Path, candidates: list[Path], config: ArbiterConfig) -> No
 
 
 def settings_text(config: ArbiterConfig) -> str:
-    """'horizon 20, hold 5, ...': the config for a card."""
+    """'horizon 30, hold 5, ...': the config for a card."""
     return ", ".join(f"{name} {value:g}" for name, value in asdict(config).items())
 
 
