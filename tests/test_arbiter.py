@@ -12,6 +12,7 @@ import pytest
 
 from core.data.library import MotionLibrary
 from core.sim.falls import body_error, has_fallen
+from core.sim.simulator import humanoid_state, load_system
 from core.skills.arbiter import (
     ARBITER_FILE,
     UNGOVERNED_REACH_M,
@@ -26,6 +27,9 @@ from core.skills.arbiter import (
 )
 from core.skills.checkpoint import DEFAULT_DIR, LoadedTracker, load_tracker
 from core.skills.evaluate import make_rollout, reference
+from core.skills.tracker import policy
+
+X = jnp.asarray([1.0, 0.0, 0.0])  # [m] the world's x axis
 
 SECONDS = 3.0
 
@@ -45,15 +49,34 @@ def silenced(tracker: LoadedTracker) -> LoadedTracker:
     return tracker._replace(params=params)
 
 
-def test_candidates_stack_weights_and_reaches(server: LoadedTracker):
-    ungoverned = server._replace(skill_config=replace(server.skill_config, target_reach_m=None))
-    candidates = Candidates([server, ungoverned])
-    assert len(candidates) == 2
+def test_each_candidate_acts_as_its_own_tracker(library: MotionLibrary,
+                                               server: LoadedTracker):
+    """Index k gives candidate k's PD targets, its governor reach included: the server's
+    governed, the same weights ungoverned, and the silenced decoder differ, and each equals
+    what the tracker alone computes."""
+    config = replace(server.skill_config, target_reach_m=None)
+    ungoverned = server._replace(skill_config=config, model=server.model.clone(config=config))
+    trackers = [server, ungoverned, silenced(server)]
+    candidates = Candidates(trackers)
+    assert len(candidates) == 3
     np.testing.assert_allclose(np.asarray(candidates.reach),
-                               [server.skill_config.target_reach_m, UNGOVERNED_REACH_M])
+                               [server.skill_config.target_reach_m, UNGOVERNED_REACH_M,
+                                server.skill_config.target_reach_m])
     assert candidates.model.config.target_reach_m is None  # reaches are applied as data
-    kernel = candidates.params["params"]["decoder"]
-    assert jax.tree.leaves(kernel)[0].shape[0] == 2
+    (q, qd, ref), _ = reference(library, "walk", 2)
+    state = humanoid_state(server.sim_config, load_system(server.sim_config), q[0], qd[0])
+    # The governor acts only on a target more than its reach from the body: shift it 0.3 m.
+    target = jax.tree.map(lambda x: x[1], ref)
+    target = target._replace(links=target.links._replace(pos=target.links.pos + 0.3 * X),
+                             current=target.current._replace(
+                                 pos=target.current.pos + 0.3 * X))
+    pd_targets = jax.jit(candidates.pd_targets)
+    outputs = [np.asarray(pd_targets(jnp.int32(k), state, target)) for k in range(3)]
+    for tracker, output in zip(trackers, outputs, strict=True):
+        own = policy(tracker.model, tracker.params, tracker.norm, state, target, None)
+        np.testing.assert_allclose(output, np.asarray(own.pd_targets), atol=1e-5)
+    assert min(np.abs(a - b).max() for i, a in enumerate(outputs)
+               for b in outputs[i + 1:]) > 1e-3
 
 
 def test_candidates_must_share_shape_and_settings(server: LoadedTracker):

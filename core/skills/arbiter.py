@@ -61,9 +61,9 @@ class ArbiterConfig:
 
 
 class Candidates:
-    """Trackers' weights stacked along a leading axis (K, ...) with their governor reaches
-    (K,) [m]; candidate 0 is the one that runs undisturbed. Every candidate must share one
-    network shape and one simulation setting."""
+    """K trackers' weights, one tree each, with their governor reaches (K,) [m]; candidate 0
+    is the one that runs undisturbed. Every candidate must share one network shape and one
+    simulation setting."""
 
     def __init__(self, trackers: list[LoadedTracker]):
         if not trackers:
@@ -81,8 +81,8 @@ class Candidates:
         # One ungoverned module for all: each candidate's reach is applied as data.
         self.model = first.model.clone(config=replace(first.skill_config, target_reach_m=None))
         self.sim_config = first.sim_config
-        self.params = jax.tree.map(lambda *x: jnp.stack(x), *[t.params for t in trackers])
-        self.norm = jax.tree.map(lambda *x: jnp.stack(x), *[t.norm for t in trackers])
+        self.params = tuple(t.params for t in trackers)
+        self.norm = tuple(t.norm for t in trackers)
         self.reach = jnp.asarray([UNGOVERNED_REACH_M if t.skill_config.target_reach_m is None
                                   else t.skill_config.target_reach_m for t in trackers],
                                  jnp.float32)
@@ -92,9 +92,16 @@ class Candidates:
 
     def pd_targets(self, index: jax.Array, state: Any, target: TrackTarget) -> jax.Array:
         """(28,) [rad] candidate `index`'s PD targets for tracking `target` from `state`."""
-        params, norm = jax.tree.map(lambda x: x[index], (self.params, self.norm))
         governed = governed_target(target, sim_link_state(state).pos[0], self.reach[index])
-        return policy(self.model, params, norm, state, governed, None).pd_targets
+
+        # A branch per candidate, each with its own weights: picking them out of weights
+        # stacked along a candidate axis copied them at every step, and tracking without
+        # look-ahead cost 2.5 times the plain tracker's (docs/tracker.md, session 49).
+        def branch(params: Any, norm: Any):
+            return lambda: policy(self.model, params, norm, state, governed, None).pd_targets
+
+        return jax.lax.switch(index, [branch(p, n) for p, n in zip(self.params, self.norm,
+                                                                    strict=True)])
 
 
 def look_ahead_scores(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig,
