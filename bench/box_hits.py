@@ -4,10 +4,10 @@
         [--cpu-cores 0] [--json]
 
 Tracks each clip with boxes thrown, as `bench.tracker` does (seeds 1000, 1001, ...), and
-records the box. A hit is the first step after a throw at which the box's velocity jumps by
-more than `JUMP_M_S` while its centre is near the humanoid and off the floor; it is put on
-the link whose origin is nearest the box's centre (a box at the pelvis's height is nearer a
-hip, the thigh's origin, than the pelvis's origin), with the box's change of momentum in
+records the box. A hit is the first step after a throw at which the box's velocity jumps
+while its centre is near the humanoid and off the floor (`core.sim.perturbation.box_hits_body`);
+it is put on the link whose origin is nearest the box's centre (a box at the pelvis's height
+is nearer a hip, the thigh's origin, than the pelvis's origin), with the box's change of momentum in
 that step and its height above the pelvis (hits on a fallen character are counted too).
 Prints, per link with both sides pooled, how many hits, how many were followed by a fall
 within `FALL_WINDOW_S`, the median impulse and height; how many runs fall after their first
@@ -38,13 +38,10 @@ from core.character.skeleton import SKELETON
 from core.cpu_cores import add_cpu_cores_option, parse_cores, pin_to_cores
 from core.data.library import load_library
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig
+from core.sim.perturbation import PerturbationConfig, box_hits_body
 from core.skills.checkpoint import DEFAULT_DIR, load_tracker
 from core.skills.evaluate import EVAL_SECONDS, make_rollout, reference
 
-JUMP_M_S = 1.0  # [m/s] the box's change of velocity in one control step that marks a hit
-NEAR_M = 0.45  # [m] the box's centre is this close to some link origin at a hit
-OFF_FLOOR_M = 0.3  # [m] and this high (a bounce on the floor is not a hit)
 FALL_WINDOW_S = 1.5  # [s] a fall this soon after a hit is counted as following it
 BASE_CLIPS = ("walk", "walker_forward", "walker_turn_left0", "walker_turn_right1")
 ASTRAY_M = 0.1  # [m] a body error above this, held until the fall, is astray for good
@@ -76,10 +73,9 @@ def first_hits(pos: np.ndarray, box: np.ndarray, box_vel: np.ndarray, period: in
     jump = np.linalg.norm(np.diff(box_vel, axis=0), axis=1)  # jump[t - 1]: into step t
     hits, seen = [], set()
     for t in range(1, len(box)):
-        distance = np.linalg.norm(pos[t] - box[t], axis=1)
-        if (t // period in seen or jump[t - 1] <= JUMP_M_S or distance.min() >= NEAR_M
-                or box[t, 2] <= OFF_FLOOR_M):
+        if t // period in seen or not box_hits_body(box[t], box_vel[t], box_vel[t - 1], pos[t]):
             continue
+        distance = np.linalg.norm(pos[t] - box[t], axis=1)
         seen.add(t // period)
         hits.append((t, int(np.argmin(distance)), float(PROJECTILE_MASS * jump[t - 1]),
                      float(box[t, 2] - pos[t, 0, 2]), bearing(pos[t - 1], box_vel[t - 1])))

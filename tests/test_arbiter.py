@@ -12,6 +12,7 @@ import pytest
 
 from core.data.library import MotionLibrary
 from core.sim.falls import body_error, has_fallen
+from core.sim.perturbation import PerturbationConfig, box_hits_body
 from core.sim.simulator import humanoid_state, load_system
 from core.skills.arbiter import (
     ARBITER_FILE,
@@ -149,3 +150,26 @@ def test_arbiter_keeps_on_the_walk_a_character_its_first_candidate_drifts_off(
     assert (np.flatnonzero(compared) % config.hold == 0).all()
     assert all(len(set(chosen[k:k + config.hold])) == 1
                for k in range(0, len(chosen), config.hold))
+
+
+def test_after_hit_steps_compares_only_after_the_box_hits(library: MotionLibrary,
+                                                          server: LoadedTracker):
+    """With `after_hit_steps`, a zero trigger compares candidates at every step of the
+    window after each hit of the box and at no other (two copies of the server's tracker:
+    the motion is the tracker's own, so its hits are those of the plain rollout)."""
+    frames = 61  # 2 s: two throws
+    (q, qd, ref), _ = reference(library, "walk", frames)
+    key = jax.random.PRNGKey(1004)
+    pos, box_pos, box_vel = make_rollout(server, PerturbationConfig(), record_box=True)(
+        q[0], qd[0], ref, key)
+    previous = np.concatenate([np.zeros((1, 3)), np.asarray(box_vel)[:-1]])
+    hits = [t for t in range(frames - 1)
+            if box_hits_body(box_pos[t], box_vel[t], previous[t], pos[t])]
+    assert hits  # measured: steps 38 and 39 (the first throw is at step 30)
+    config = ArbiterConfig(horizon=5, hold=1, trigger_error_m=0.0, after_hit_steps=4)
+    rollout = make_arbitrated_rollout(Candidates([server, server]), config,
+                                      PerturbationConfig(), record_choice=True)
+    _, _, compared = rollout(q[0], qd[0], ref, key)
+    alert = sorted({t + k for t in hits for k in range(1, config.after_hit_steps + 1)})
+    assert np.flatnonzero(np.asarray(compared)).tolist() == [t for t in alert
+                                                             if t < frames - 1]

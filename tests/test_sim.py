@@ -16,6 +16,7 @@ from core.sim.perturbation import (
     BOX_HIT_LINKS,
     PerturbationConfig,
     PushConfig,
+    box_hits_body,
     has_landed,
     is_throw_step,
     launch,
@@ -116,10 +117,22 @@ def test_a_thrown_box_hits_and_pushes_the_character():
     state = launch(config, sys, state, PerturbationConfig(max_height_m=0.0),
                    jax.random.PRNGKey(3))
     targets = jnp.zeros(SKELETON.act_size)
-    run = jax.jit(lambda s: jax.lax.scan(
-        lambda x, _: (control_step(config, sys, x, targets), x.qd[0:3]), s, None, length=20))
-    _, root_vel = run(state)
+
+    def step(x, _):
+        x = control_step(config, sys, x, targets)
+        box = (x.q[SKELETON.q_size:SKELETON.q_size + 3], x.qd[SKELETON.qd_size:][:3])
+        return x, (x.qd[0:3], box, link_frames(x)[0])
+
+    run = jax.jit(lambda s: jax.lax.scan(step, s, None, length=20))
+    _, (root_vel, (box_pos, box_vel), link_pos) = run(state)
     assert np.abs(np.asarray(root_vel)[:, :2]).max() > 0.1  # the pelvis got pushed
+    # The hit is seen in one step: the box's velocity jumps there, next to the body.
+    previous = np.concatenate([state.qd[SKELETON.qd_size:][None, :3], box_vel[:-1]])
+    hits = [bool(box_hits_body(*args)) for args in zip(box_pos, box_vel, previous, link_pos,
+                                                        strict=True)]
+    first = hits.index(True)
+    assert 5 <= first <= 15  # 2 m at 5 m/s: about 0.4 s, 12 control steps
+    assert np.linalg.norm(box_vel[first] - previous[first]) > 1.0
 
 
 def test_the_parked_box_leaves_the_humanoid_as_without_it():

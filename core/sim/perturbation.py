@@ -37,6 +37,14 @@ LANDED_HEIGHT_M = 1.5 * PROJECTILE_HALF_SIZE
 GRAVITY = 9.81  # [m/s^2]
 
 
+# A hit of the box on the body: in one control step the box's velocity jumps by more than
+# HIT_JUMP_M_S [m/s] (gravity adds 0.33 m/s) while its centre is within HIT_NEAR_M [m] of a
+# link origin and more than HIT_OFF_FLOOR_M [m] above the floor (a bounce is no hit).
+HIT_JUMP_M_S = 1.0
+HIT_NEAR_M = 0.45
+HIT_OFF_FLOOR_M = 0.3
+
+
 @dataclass(frozen=True)
 class PerturbationConfig:
     """How boxes are thrown."""
@@ -93,6 +101,16 @@ def park_if_landed(sim: SimConfig, sys: Any, state: Any) -> Any:
     paid only on the step it happens)."""
     landed = has_landed(state.q[SKELETON.q_size:SKELETON.q_size + 3])
     return jax.lax.cond(landed, lambda s: park(sim, sys, s), lambda s: s, state)
+
+
+def box_hits_body(box_position: jax.Array, box_velocity: jax.Array,
+                  previous_box_velocity: jax.Array, link_pos: jax.Array) -> jax.Array:
+    """Whether the box, at `box_position` (3,) [m] with `box_velocity` (3,) [m/s] after a
+    control step and `previous_box_velocity` (3,) before it, hit the body whose link origins
+    are at `link_pos` (13, 3) [m] in that step (the rule above)."""
+    jump = jnp.linalg.norm(box_velocity - previous_box_velocity)
+    near = jnp.min(jnp.linalg.norm(link_pos - box_position, axis=-1))
+    return (jump > HIT_JUMP_M_S) & (near < HIT_NEAR_M) & (box_position[2] > HIT_OFF_FLOOR_M)
 
 
 def is_throw_step(config: PerturbationConfig, step: jax.Array, control_hz: float) -> jax.Array:

@@ -8,7 +8,8 @@ model: whenever the body is off its reference by more than `trigger_error_m`, ea
 the present state, tracking the same reference, and the one whose look-ahead ends nearest
 the reference (a fall counting as far) runs the next `hold` steps. Below the trigger the
 first candidate runs alone and nothing is simulated ahead, so undisturbed tracking costs
-what it did.
+what it did. With `after_hit_steps`, candidates are compared only in the steps after the
+box hits the body: a low trigger then costs nothing where nothing hits.
 
 What the look-ahead knows: the present state of the world, a box in flight included, and the
 reference ahead (the plan); not the boxes thrown later (the evaluation throws them from
@@ -28,14 +29,16 @@ import argparse
 import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from core.character.skeleton import SKELETON
 from core.checkpoint import load_json, save_json
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, throw_on_schedule
+from core.sim.perturbation import PerturbationConfig, box_hits_body, throw_on_schedule
 from core.sim.simulator import SimConfig, control_step, humanoid_state, load_system
 from core.skills.checkpoint import LoadedTracker, load_tracker
 from core.skills.governor import governed_target
@@ -58,6 +61,14 @@ class ArbiterConfig:
     # [m] what a fall within the look-ahead adds to its score (the head more than 0.5 m below
     # the reference's: core/sim/falls.py): more than any error a standing body reaches
     fall_penalty_m: float = 10.0
+    # Control steps after the box hits the body (core.sim.perturbation.box_hits_body) during
+    # which candidates may be compared; 0: whenever the trigger says, hit or not. With it,
+    # tracking that nothing has hit simulates nothing ahead, whatever its error, so the
+    # trigger can be low.
+    after_hit_steps: int = 0
+
+
+DEFAULT_ARBITER = ArbiterConfig()
 
 
 class Candidates:
@@ -104,6 +115,20 @@ class Candidates:
                                                                     strict=True)])
 
 
+class Choice(NamedTuple):
+    """The arbiter's running state between control steps."""
+
+    candidate: jax.Array  # () int32: the candidate that runs this step
+    hold_left: jax.Array  # () int32: steps before the next choice is due (<= 0: now)
+    box_velocity: jax.Array  # (3,) [m/s] the box's after the last step (zero without a box)
+    alert_left: jax.Array  # () int32: steps left of the alert after the last hit (<= 0: none)
+
+
+# A choice due at once, nothing hit yet.
+# (NumPy values: a module that computes with JAX on import breaks `core.cpu_cores` pinning.)
+FIRST_CHOICE = Choice(np.int32(0), np.int32(0), np.zeros(3, np.float32), np.int32(0))
+
+
 def look_ahead_scores(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig,
                       sys: Any, state: Any, ahead: TrackTarget) -> jax.Array:
     """(K,) [m] each candidate's score from `state` over the reference entries `ahead`
@@ -129,29 +154,54 @@ def look_ahead_scores(config: ArbiterConfig, candidates: Candidates, sim_config:
 
 
 def choose(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig, sys: Any,
-           state: Any, ref: TrackTarget, t: jax.Array, chosen: jax.Array,
-           hold_left: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The candidate to run at step `t` of the time-major reference `ref` (padded `horizon`
-    entries past the last step), the steps left before the next choice, and whether
-    candidates were simulated ahead. A choice is due when the last one's `hold` is over; it
-    compares candidates only if the body is then off the reference of the present frame
-    (`ref.links` at `t`) by more than the trigger and has not fallen, and falls back to
-    candidate 0 otherwise (a branch: the look-ahead is paid only when it is made)."""
-    due = hold_left <= 0
-    pos, ref_pos = sim_link_state(state).pos, ref.links.pos[t]
+           state: Any, ahead: TrackTarget, choice: Choice) -> tuple[Choice, jax.Array]:
+    """The choice for the control step from `state` whose next `horizon` targets are `ahead`
+    (horizon, ...; the first is this step's), and whether candidates were simulated ahead.
+    A choice is due when the last one's `hold` is over; it compares candidates only if the
+    body is then off the reference of the present frame (`ahead.current` of the first) by
+    more than the trigger, has not fallen and (with `after_hit_steps`) was hit by the box
+    lately, and falls back to candidate 0 otherwise (a branch: the look-ahead is paid only
+    when it is made)."""
+    due = choice.hold_left <= 0
+    pos, present = sim_link_state(state).pos, ahead.current.pos[0]
+    alert = (choice.alert_left > 0) if config.after_hit_steps > 0 else True
     # Nothing is compared once the body has fallen: no candidate gets it up again.
-    compare = (due & (body_error(pos, ref_pos) > config.trigger_error_m)
-               & ~has_fallen(pos, ref_pos))
-    ahead = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, t + 1, config.horizon), ref)
+    compare = (due & alert & (body_error(pos, present) > config.trigger_error_m)
+               & ~has_fallen(pos, present))
 
     def nearest() -> jax.Array:
         scores = look_ahead_scores(config, candidates, sim_config, sys, state, ahead)
         return jnp.argmin(scores).astype(jnp.int32)
 
     best = jax.lax.cond(compare, nearest, lambda: jnp.int32(0))
-    chosen = jnp.where(due, best, chosen)
-    hold_left = jnp.where(due, config.hold, hold_left) - 1
-    return chosen, hold_left, compare
+    return choice._replace(candidate=jnp.where(due, best, choice.candidate),
+                           hold_left=jnp.where(due, config.hold, choice.hold_left) - 1), compare
+
+
+def after_step(config: ArbiterConfig, state: Any, choice: Choice) -> Choice:
+    """`choice` with the box's velocity and the alert updated from the state after a
+    control step: the alert lasts `after_hit_steps` from the box's last hit."""
+    if state.qd.shape[-1] == SKELETON.qd_size:  # no box in this system: nothing hits
+        return choice._replace(alert_left=choice.alert_left - 1)
+    box_position = state.q[SKELETON.q_size:SKELETON.q_size + 3]
+    box_velocity = state.qd[SKELETON.qd_size:SKELETON.qd_size + 3]
+    hit = box_hits_body(box_position, box_velocity, choice.box_velocity,
+                        sim_link_state(state).pos)
+    alert_left = jnp.where(hit, config.after_hit_steps, choice.alert_left - 1)
+    return choice._replace(box_velocity=box_velocity, alert_left=alert_left)
+
+
+def arbitrated_step(config: ArbiterConfig, candidates: Candidates, sim_config: SimConfig,
+                    sys: Any, state: Any, ahead: TrackTarget, choice: Choice
+                    ) -> tuple[Any, Choice, jax.Array]:
+    """One control step from `state` towards `ahead`'s first target, by the candidate
+    `choose` picks; returns the new state, the choice and whether candidates were simulated
+    ahead. ahead: the next `horizon` targets (horizon, ...)."""
+    choice, compared = choose(config, candidates, sim_config, sys, state, ahead, choice)
+    target = jax.tree.map(lambda x: x[0], ahead)
+    state = control_step(sim_config, sys, state,
+                         candidates.pd_targets(choice.candidate, state, target))
+    return state, after_step(config, state, choice), compared
 
 
 def pad_reference(ref: TrackTarget, extra: int) -> TrackTarget:
@@ -175,19 +225,18 @@ def make_arbitrated_rollout(candidates: Candidates, config: ArbiterConfig,
         padded = pad_reference(ref, config.horizon)
 
         def step(carry, t):
-            state, key, chosen, hold_left = carry
+            state, key, choice = carry
             if perturbation is not None:
                 key, throw_key = jax.random.split(key)
                 state = throw_on_schedule(perturbation, sim_config, sys, state, t, throw_key)
-            chosen, hold_left, compared = choose(config, candidates, sim_config, sys, state,
-                                                 padded, t, chosen, hold_left)
-            target = jax.tree.map(lambda x: x[t + 1], padded)
-            state = control_step(sim_config, sys, state,
-                                 candidates.pd_targets(chosen, state, target))
-            out = (sim_link_state(state).pos, chosen, compared)
-            return (state, key, chosen, hold_left), out if record_choice else out[0]
+            ahead = jax.tree.map(
+                lambda x: jax.lax.dynamic_slice_in_dim(x, t + 1, config.horizon), padded)
+            state, choice, compared = arbitrated_step(config, candidates, sim_config, sys,
+                                                      state, ahead, choice)
+            out = (sim_link_state(state).pos, choice.candidate, compared)
+            return (state, key, choice), out if record_choice else out[0]
 
-        start = (humanoid_state(sim_config, sys, q0, qd0), key, jnp.int32(0), jnp.int32(0))
+        start = (humanoid_state(sim_config, sys, q0, qd0), key, FIRST_CHOICE)
         _, out = jax.lax.scan(step, start, jnp.arange(steps))
         return out
 
@@ -222,8 +271,10 @@ def save_arbiter(out: Path, candidates: list[Path], config: ArbiterConfig) -> No
         "candidates": [os.path.relpath(c.resolve(), out.resolve()) for c in candidates]})
     card = ["# Skill tracker: a look-ahead arbiter over trained trackers", "",
             "No weights of its own: the candidates below, each a trained tracker checkpoint, "
-            "are simulated ahead whenever the body is off its reference, and the one that "
-            "stays closest runs (core/skills/arbiter.py).", "",
+            "are simulated ahead whenever the body is off its reference"
+            + (f" in the {config.after_hit_steps} control steps after the box hits it"
+               if config.after_hit_steps > 0 else "")
+            + ", and the one that stays closest runs (core/skills/arbiter.py).", "",
             f"- Command: `{arbiter_command(out, candidates, config)}`",
             f"- Settings: {settings_text(config)}",
             "- Candidates (the first runs undisturbed): "
