@@ -17,6 +17,7 @@ from fastapi import Depends, Request, WebSocket
 from core.actor.actor import Actor, ActorConfig
 from core.planner.planner import Planner
 from core.sim.assist import AssistConfig
+from core.skills.arbiter import DEFAULT_ARBITER, is_arbiter, load_arbiter, settings_text
 from core.skills.checkpoint import load_tracker
 from server.generation import Generator
 from server.schemas import Limits
@@ -39,7 +40,14 @@ def load_actor(settings: Settings, report: Report) -> Actor:
     report(f"loading planner from {settings.planner_dir}")
     planner = Planner.load(settings.planner_dir)
     report(f"loading tracker from {settings.tracker_dir}")
-    tracker = load_tracker(settings.tracker_dir)
+    candidates, arbiter = None, DEFAULT_ARBITER
+    if is_arbiter(settings.tracker_dir):
+        trackers, candidates, arbiter = load_arbiter(settings.tracker_dir)
+        tracker = trackers[0]
+        report(f"after a push, a look-ahead arbiter over {len(trackers)} trackers "
+               f"({settings_text(arbiter)})")
+    else:
+        tracker = load_tracker(settings.tracker_dir)
     assist = AssistConfig(max_force=settings.assist_force, max_torque=settings.assist_torque)
     if assist.enabled:
         report(f"root assist on: up to {assist.max_force:g} N and {assist.max_torque:g} N m "
@@ -55,7 +63,7 @@ def load_actor(settings: Settings, report: Report) -> Actor:
     return Actor(planner, tracker, ActorConfig(
         assist=assist, standing_plan_candidates=settings.standing_plan_candidates,
         continuation_plan_candidates=settings.continuation_plan_candidates,
-        drift_replan_m=settings.drift_replan_m))
+        drift_replan_m=settings.drift_replan_m, arbiter=arbiter), candidates)
 
 
 def warm_up(actor: Actor, report: Report) -> dict[str, float]:

@@ -43,7 +43,9 @@ class Settings(BaseSettings):
     generate_queue: int = Field(4, ge=1, le=64, description="POST /generate requests running or "
                                 "waiting; more get 503")
     planner_dir: Path = Field(PLANNER_DIR, description="planner checkpoint directory")
-    tracker_dir: Path = Field(TRACKER_DIR, description="tracker checkpoint directory")
+    tracker_dir: Path = Field(TRACKER_DIR, description="tracker checkpoint directory, or an "
+                              "arbiter's (core.skills.arbiter: its candidates track the "
+                              "seconds after a push)")
     assist_force: float = Field(0.0, ge=0, description="root assist: cap on a force holding "
                                 "the pelvis to the plan [N] (0: none; not physical, "
                                 "docs/tracker.md)")

@@ -57,6 +57,7 @@ from core.rotations import heading_angle, yaw_quat
 from core.sim.assist import AssistConfig
 from core.sim.perturbation import has_landed
 from core.sim.simulator import humanoid_q
+from core.skills.arbiter import ArbiterConfig, Candidates
 from core.skills.checkpoint import load_tracker
 from core.skills.evaluate import make_rollout
 from core.skills.references import load_plans
@@ -720,3 +721,32 @@ def test_plan_bench_measures_and_pins_the_plans_sliding_feet(library: MotionLibr
     for before, after in zip(plans, pinned, strict=True):
         np.testing.assert_array_equal(after[:, :7], before[:, :7])  # root untouched
         assert np.abs(after - before).max() > 0.01  # the legs did move
+
+
+def test_after_a_push_the_arbiter_tracks_the_plan_the_tracker_would(actor: Actor):
+    """With candidates, the frames simulated with the box are the look-ahead arbiter's: it
+    follows the same plan frames as the tracker alone (two copies of the tracker as
+    candidates make the tracker's own frames), compares them at every choice (`hold`
+    frames apart, trigger 0) and reports each comparison; without the box it is idle."""
+    arbiter = ArbiterConfig(horizon=5, hold=3, trigger_error_m=0.0)
+    config = replace(FAST, arbiter=arbiter)
+    twice = Candidates([actor.tracker, actor.tracker])
+    arbitrated = Session(Actor(actor.planner, actor.tracker, config, twice), seed=11,
+                         instruction="a person walks forward")
+    alone = Session(actor, seed=11, instruction="a person walks forward")
+    frames = {}
+    for name, session in (("arbitrated", arbitrated), ("alone", alone)):
+        frames[name] = [session.step() for _ in range(8)]
+        session.push()
+        frames[name] += [session.step() for _ in range(FAST.push_frames + 5)]
+    for mine, theirs in zip(frames["arbitrated"], frames["alone"], strict=True):
+        np.testing.assert_allclose(mine.q, theirs.q, atol=2e-3)
+        assert (mine.box is None) == (theirs.box is None)
+    looked = [i for i, f in enumerate(frames["arbitrated"])
+              for e in f.events if e["type"] == "look_ahead"]
+    boxed = [i for i, f in enumerate(frames["arbitrated"]) if f.box is not None]
+    assert looked == boxed[::arbiter.hold]  # at the box's first frame, then every `hold`
+    assert not any(e["type"] == "look_ahead" for f in frames["alone"] for e in f.events)
+    with pytest.raises(ValueError, match="root assist"):
+        Actor(actor.planner, actor.tracker,
+              replace(FAST, assist=AssistConfig(max_force=100.0)), twice)

@@ -10,6 +10,13 @@ step about 2.5x dearer (`docs/serving.md`), so characters are simulated without 
 for the seconds after a push: `push` moves a state into the box system with the box
 thrown, `settle` moves it back (both re-initialise the pipeline state from the generalized
 coordinates, which define it). `step` picks the compiled step by the state's size.
+
+With candidate trackers (`core.skills.arbiter`; the tracker is their first), the seconds
+after a push are tracked by the look-ahead arbiter instead (`arbitrated_step`): when the
+body is off its plan, each candidate is simulated ahead along the plan's next frames and the
+one that ends nearest runs. That is while the box is in the simulation and, with the
+arbiter's `after_hit_steps`, for that many steps after its last hit on the body (the box
+may have landed); otherwise the character runs the tracker alone, at its own cost.
 """
 
 from __future__ import annotations
@@ -39,6 +46,14 @@ from core.sim.simulator import (
     init,
     link_frames,
     load_system,
+)
+from core.skills.arbiter import (
+    DEFAULT_ARBITER,
+    FIRST_CHOICE,
+    ArbiterConfig,
+    Candidates,
+    Choice,
+    arbitrated_step,
 )
 from core.skills.checkpoint import LoadedTracker
 from core.skills.tracker import TrackTarget, track
@@ -101,16 +116,25 @@ class ActorConfig:
     # The root assist (core/sim/assist.py): a capped wrench holding the pelvis to the plan.
     # Off by default; on, the character is held up by a force that is not its own.
     assist: AssistConfig = NO_ASSIST
+    # How candidate trackers, when the Actor has them, are arbitrated after a push
+    # (core.skills.arbiter; the horizon is how many plan frames each step needs ahead).
+    arbiter: ArbiterConfig = DEFAULT_ARBITER
 
 
 class Actor:
     """Planner + tracker with compiled step functions, shared by all sessions."""
 
     def __init__(self, planner: Planner, tracker: LoadedTracker,
-                 config: ActorConfig = ActorConfig()) -> None:
+                 config: ActorConfig = ActorConfig(),
+                 candidates: Candidates | None = None) -> None:
+        """candidates: trackers arbitrated after a push (`arbitrated_step`), `tracker`'s
+        weights their first; None: the tracker alone, pushed or not."""
+        if candidates is not None and config.assist.enabled:
+            raise ValueError("the arbiter's candidates are simulated without the root assist")
         self.planner = planner
         self.tracker = tracker
         self.config = config
+        self.candidates = candidates
         sim = replace(tracker.sim_config, projectile=False)
         if config.solver_iterations is not None:
             sim = replace(sim, solver_iterations=config.solver_iterations)
@@ -122,6 +146,9 @@ class Actor:
         self._step = jax.jit(step)
         self._step_box = jax.jit(self._step_fn(box_sim, self.box_sys))
         self._push = jax.jit(self._push_impl)
+        if candidates is not None:
+            self._arbitrated_step = jax.jit(self._arbitrated_fn(sim, self.sys))
+            self._arbitrated_step_box = jax.jit(self._arbitrated_fn(box_sim, self.box_sys))
         self._settle = jax.jit(lambda state: init(sim, self.sys, humanoid_q(state),
                                                   humanoid_qd(state)))
         self._standing = jax.jit(self._standing_impl)
@@ -146,6 +173,16 @@ class Actor:
                              self.config.assist)
             pos, rot = link_frames(state)
             return state, humanoid_q(state), pos, rot
+
+        return step
+
+    def _arbitrated_fn(self, sim: SimConfig, sys: Any) -> Callable[..., tuple]:
+        def step(state: Any, ahead: TrackTarget, choice: Choice
+                 ) -> tuple[Any, jax.Array, jax.Array, jax.Array, Choice, jax.Array]:
+            state, choice, compared = arbitrated_step(self.config.arbiter, self.candidates,
+                                                      sim, sys, state, ahead, choice)
+            pos, rot = link_frames(state)
+            return state, humanoid_q(state), pos, rot, choice, compared
 
         return step
 
@@ -178,6 +215,22 @@ class Actor:
         step = self._step_box if self.has_box(state) else self._step
         state, q, pos, rot = step(state, target)
         return state, np.asarray(q), np.asarray(pos), np.asarray(rot)
+
+    def arbitrates(self, state: Any, choice: Choice) -> bool:
+        """Whether the step from `state` with the arbiter's `choice` is the arbiter's: with
+        candidates, while the box is thrown or the alert after its last hit lasts."""
+        return self.candidates is not None and (self.has_box(state)
+                                                or int(choice.alert_left) > 0)
+
+    def arbitrated_step(self, state: Any, ahead: TrackTarget, choice: Choice
+                        ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, Choice, bool]:
+        """One control step by the arbiter (with candidates) towards the first of the
+        plan's next `ActorConfig.arbiter.horizon` targets `ahead` (time-major); returns
+        `step`'s four results, the next choice, and whether candidates were simulated ahead
+        in it."""
+        step = self._arbitrated_step_box if self.has_box(state) else self._arbitrated_step
+        state, q, pos, rot, choice, compared = step(state, ahead, choice)
+        return state, np.asarray(q), np.asarray(pos), np.asarray(rot), choice, bool(compared)
 
     def rollout(self, state: Any, targets: TrackTarget, fallen: int,
                 flag_xy: np.ndarray | None, drift_from: int | None = None
@@ -246,6 +299,11 @@ class Actor:
         timed("push", lambda: self.push(state, jax.random.PRNGKey(0)).q)
         pushed = self.push(state, jax.random.PRNGKey(0))
         timed("tracker with box", lambda: self.step(pushed, target)[1])
+        if self.candidates is not None:
+            ahead = plan_targets(np.repeat(q, self.config.arbiter.horizon, axis=0))
+            timed("arbiter with box", lambda: self.arbitrated_step(pushed, ahead,
+                                                                   FIRST_CHOICE)[1])
+            timed("arbiter", lambda: self.arbitrated_step(state, ahead, FIRST_CHOICE)[1])
         timed("settle", lambda: self.settle(pushed).q)
         if offline:
             targets = plan_targets(np.repeat(q, self.chunk_frames, axis=0))

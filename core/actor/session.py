@@ -35,6 +35,13 @@ That is what lets a session, live or offline, sample several plans from standing
 execute the one the tracker does best on (`standing_candidates`, `core.actor.plan_choice`).
 An offline session can also choose where a plan continues the last
 (`continuation_candidates`).
+
+A push throws the paper's 2 kg box at the character; it is simulated with the box until the
+box lands (at most `push_frames`). If the Actor has candidate trackers, those frames (and,
+with the arbiter's `after_hit_steps`, that many after the box's last hit) are the look-ahead
+arbiter's (`Actor.arbitrated_step`): each step hands it the plan's next frames (the last
+repeated past the plan's end), and a step that simulated candidates ahead reports a
+`look_ahead` event with the candidate it chose.
 """
 
 from __future__ import annotations
@@ -65,6 +72,7 @@ from core.rotations import heading_angle
 from core.sim.falls import body_error, has_fallen
 from core.sim.perturbation import has_landed
 from core.sim.simulator import humanoid_q, link_frames
+from core.skills.arbiter import FIRST_CHOICE
 from core.skills.tracker import TrackTarget
 
 DEFAULT_INSTRUCTION = "a person stands still"
@@ -212,7 +220,28 @@ class Session:
         target = self.begin_step()
         if self.standing_by:
             return self._stand_by()
-        return self.end_step(target, *self.actor.step(self.state, target))
+        return self.end_step(target, *self._physics_step(target))
+
+    def _physics_step(self, target: TrackTarget) -> tuple[Any, np.ndarray, np.ndarray,
+                                                          np.ndarray]:
+        """`Actor.step` towards `target`, or the arbiter's step after a push."""
+        if not self.actor.arbitrates(self.state, self._arbiter_choice):
+            self._arbiter_choice = FIRST_CHOICE
+            return self.actor.step(self.state, target)
+        state, q, pos, rot, self._arbiter_choice, compared = self.actor.arbitrated_step(
+            self.state, self._targets_ahead(), self._arbiter_choice)
+        if compared:
+            self._event("look_ahead", candidate=int(self._arbiter_choice.candidate))
+        return state, q, pos, rot
+
+    def _targets_ahead(self) -> TrackTarget:
+        """The arbiter's horizon of targets from this step's (time-major)."""
+        horizon = self.config.arbiter.horizon
+        if self.plan is None:
+            return jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], horizon, axis=0),
+                                self._hold)
+        rows = np.minimum(np.arange(self._cursor, self._cursor + horizon), len(self.plan.q) - 1)
+        return jax.tree.map(lambda x: x[rows], self.plan.targets)
 
     @property
     def standing_by(self) -> bool:
@@ -290,8 +319,9 @@ class Session:
         does not depend on timing either.
         """
         target = self.begin_step(wait_at_switch=True)
-        if self.plan is None or max_frames <= 1 or self.actor.has_box(self.state):
-            return [self.end_step(target, *self.actor.step(self.state, target))]
+        if (self.plan is None or max_frames <= 1 or self.actor.has_box(self.state)
+                or self.actor.arbitrates(self.state, self._arbiter_choice)):
+            return [self.end_step(target, *self._physics_step(target))]
         first = self._cursor  # the plan frame `target` is
         # The last frame of this rollout: where the next plan is requested, or joined.
         end = self._switch_frame() - (0 if self._pending is not None else self._lead())
@@ -344,6 +374,7 @@ class Session:
         self.pos, self.rot = (np.asarray(x) for x in link_frames(self.state))
         self.history: deque[np.ndarray] = deque([q], maxlen=self.config.history_frames)
         self.plan, self._fallen_frames, self._box_frames = None, 0, 0
+        self._arbiter_choice = FIRST_CHOICE  # the arbiter's, after a push (Actor.arbitrated_step)
         self._hold = frame_at(plan_targets(np.stack([q, q])), 1)
 
     # Planning.
