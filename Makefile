@@ -12,7 +12,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
 	train-locomotion-world-weight8 train-locomotion-averaged govern-locomotion \
-	arbitrate-locomotion \
+	arbitrate-locomotion arbitrate-locomotion8 \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -238,6 +238,16 @@ arbitrate-locomotion: $(INSTALLED)
 	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_arbitrated --horizon 30 \
 		--trigger-error-m 0.08 checkpoints/locomotion_governed checkpoints/locomotion_3h_lowered \
 		checkpoints/locomotion_world_weight8 checkpoints/locomotion_3h_continued
+
+# Eight candidates, compared only in the 1.5 s after the box hits the body (docs/tracker.md,
+# session 49).
+arbitrate-locomotion8: $(INSTALLED)
+	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_arbitrated8 --horizon 30 \
+		--trigger-error-m 0.03 --after-hit-steps 45 checkpoints/locomotion_governed \
+		checkpoints/locomotion_3h_lowered checkpoints/locomotion_world_weight8 \
+		checkpoints/locomotion_3h_continued checkpoints/locomotion_averaged \
+		checkpoints/locomotion_world_weight4 checkpoints/locomotion_all_pushed \
+		checkpoints/locomotion_lower_lr
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
