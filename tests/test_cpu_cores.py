@@ -93,7 +93,6 @@ def test_pinning_after_jax_started_is_refused_but_a_no_op_is_not():
 def test_the_entry_points_leave_jax_unstarted_until_they_pin():
     """A module-level JAX array anywhere under these imports would start JAX, and pinning
     would then be refused (core/skills/balance.py's UP once did)."""
-    run_with_every_core("import bench.tracker, bench.serving, bench.pushes, core.skills.train, "
-                        "server.__main__\n"
+    run_with_every_core("import bench.tracker, bench.serving, core.skills.train, server.__main__\n"
                         "from core.cpu_cores import jax_started\n"
                         "assert not jax_started()\n")
