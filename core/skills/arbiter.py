@@ -264,7 +264,7 @@ def arbiter_command(out: Path | str, candidates: list[Path] | list[str],
 def save_arbiter(out: Path, candidates: list[Path], config: ArbiterConfig) -> None:
     """Write `out`/arbiter.json (the candidates' directories relative to `out`) and a card."""
     trackers = [load_tracker(c) for c in candidates]
-    Candidates(trackers)  # refuses candidates that cannot be stacked before anything is written
+    Candidates(trackers)  # refuses incompatible candidates before anything is written
     out.mkdir(parents=True, exist_ok=True)
     save_json(out / ARBITER_FILE, {
         "config": asdict(config),
@@ -291,7 +291,7 @@ def settings_text(config: ArbiterConfig) -> str:
 
 
 def load_arbiter(directory: Path) -> tuple[list[LoadedTracker], Candidates, ArbiterConfig]:
-    """The candidates' trackers (the first is the one that runs undisturbed), them stacked,
+    """The candidates' trackers (the first is the one that runs undisturbed), them together,
     and the config of the arbitrated tracker in `directory`."""
     data = load_json(directory / ARBITER_FILE)
     trackers = [load_tracker(directory / c) for c in data["candidates"]]
