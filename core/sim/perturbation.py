@@ -81,6 +81,11 @@ def launch(sim: SimConfig, sys: Any, state: Any, config: PerturbationConfig,
     return init(sim, sys, q, qd)
 
 
+def box_motion(state: Any) -> tuple[jax.Array, jax.Array]:
+    """The box's position (3,) [m] and velocity (3,) [m/s] in a state of the box system."""
+    return state.q[SKELETON.q_size:SKELETON.q_size + 3], state.qd[SKELETON.qd_size:][:3]
+
+
 def has_landed(box_position: jax.Array) -> jax.Array:
     """Whether a box at world position (..., 3) [m] lies on the floor."""
     return box_position[..., 2] < LANDED_HEIGHT_M
@@ -99,7 +104,7 @@ def park(sim: SimConfig, sys: Any, state: Any) -> Any:
 def park_if_landed(sim: SimConfig, sys: Any, state: Any) -> Any:
     """`park` once the box has landed, else the state as it is (a branch, so the re-init is
     paid only on the step it happens)."""
-    landed = has_landed(state.q[SKELETON.q_size:SKELETON.q_size + 3])
+    landed = has_landed(box_motion(state)[0])
     return jax.lax.cond(landed, lambda s: park(sim, sys, s), lambda s: s, state)
 
 

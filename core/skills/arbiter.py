@@ -38,7 +38,12 @@ import numpy as np
 from core.character.skeleton import SKELETON
 from core.checkpoint import load_json, save_json
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, box_hits_body, throw_on_schedule
+from core.sim.perturbation import (
+    PerturbationConfig,
+    box_hits_body,
+    box_motion,
+    throw_on_schedule,
+)
 from core.sim.simulator import SimConfig, control_step, humanoid_state, load_system
 from core.skills.checkpoint import LoadedTracker, load_tracker
 from core.skills.governor import governed_target
@@ -183,8 +188,7 @@ def after_step(config: ArbiterConfig, state: Any, choice: Choice) -> Choice:
     control step: the alert lasts `after_hit_steps` from the box's last hit."""
     if state.qd.shape[-1] == SKELETON.qd_size:  # no box in this system: nothing hits
         return choice._replace(alert_left=choice.alert_left - 1)
-    box_position = state.q[SKELETON.q_size:SKELETON.q_size + 3]
-    box_velocity = state.qd[SKELETON.qd_size:SKELETON.qd_size + 3]
+    box_position, box_velocity = box_motion(state)
     hit = box_hits_body(box_position, box_velocity, choice.box_velocity,
                         sim_link_state(state).pos)
     alert_left = jnp.where(hit, config.after_hit_steps, choice.alert_left - 1)

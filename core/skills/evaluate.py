@@ -21,7 +21,7 @@ from core.data.library import MotionLibrary
 from core.data.motion import Motion
 from core.sim.assist import NO_ASSIST, AssistConfig
 from core.sim.falls import body_error, has_fallen
-from core.sim.perturbation import PerturbationConfig, throw_on_schedule
+from core.sim.perturbation import PerturbationConfig, box_motion, throw_on_schedule
 from core.sim.simulator import control_step, humanoid_state, load_system, standing_state
 from core.skills.checkpoint import LoadedTracker
 from core.skills.observation import LinkState
@@ -62,8 +62,7 @@ def make_rollout(tracker: LoadedTracker, perturbation: PerturbationConfig | None
                              state, target, None, assist)
             out = (sim_link_state(state).pos,)
             if record_box:
-                box_q, box_qd = state.q[SKELETON.q_size:], state.qd[SKELETON.qd_size:]
-                out += (box_q[:3], box_qd[:3])
+                out += box_motion(state)
             if record_q:
                 out += (state.q[: SKELETON.q_size],)
             return (state, key), out if len(out) > 1 else out[0]
