@@ -29,7 +29,12 @@ from bench.tracker_plans import (
     with_pinned_feet,
 )
 from core.actor.actor import Actor, ActorConfig
-from core.actor.collect_plans import collect_plans, save_plans
+from core.actor.collect_plans import (
+    collect_plans,
+    collect_standing_plans,
+    save_plans,
+    standing_pose_held,
+)
 from core.actor.offline import Rollout, generate
 from core.actor.plan_choice import (
     Score,
@@ -403,6 +408,25 @@ def test_collected_plans_start_where_tracking_them_starts(actor: Actor, tmp_path
         ["plan_0000", "plan_0001"]
     for motion, plan in zip(motions, plans, strict=True):
         np.testing.assert_allclose(motion.q, plan, atol=1e-6)
+
+
+def test_plans_from_standing_are_the_sessions_first_plans(actor: Actor):
+    """`collect_plans --from-standing`: plan k is the first plan of a session given the
+    instruction with seed 1000 x seed + k, from the standing pose; `--hold-frames` is that
+    pose, still."""
+    text = "a person stands still"
+    with pytest.raises(ValueError, match="seed 0"):
+        collect_standing_plans(actor, text, 1, seed=0, progress=False)
+    plans = collect_standing_plans(actor, text, 2, seed=1, progress=False)
+    standing = np.asarray(humanoid_q(actor.standing()))
+    for k, plan in enumerate(plans):
+        session = Session(actor, seed=1000 + k, instruction=text)
+        session.step()
+        np.testing.assert_allclose(plan, session.plan.q, atol=1e-6)
+        np.testing.assert_allclose(plan[0], standing, atol=1e-6)
+    assert np.abs(plans[0] - plans[1]).max() > 1e-3  # two keys, two plans
+    held = standing_pose_held(actor, 5)
+    assert held.shape == (5, 35) and np.all(held == standing.astype(np.float32))
 
 
 def test_the_plan_bench_tracks_the_waypoint_tasks_first_plans(actor: Actor):
