@@ -1,8 +1,10 @@
 """Tracker evaluation on the server's checkpoint: `python -m bench.tracker [--json]`.
 
 Every library clip from its first frame (cyclic clips looped to 10 s), without and with the
-paper's perturbation (a 2 kg box every second) on the locomotion clips; 5 s of random skills
-from standing; tracking cost. Fall times of single rollouts are chaotic in the start state
+paper's perturbation (a 2 kg box every second) on the locomotion clips; the standing pose
+held for 10 s (`core.skills.evaluate.standing_reference`: what "a person stands still" asks at
+its simplest), from `--starts` starts and with boxes; 5 s of random skills from standing;
+tracking cost. Fall times of single rollouts are chaotic in the start state
 (docs/tracker.md, session 7): `--starts N` also tracks each locomotion clip from N - 1
 first frames with 0.01 rad of joint noise and reports the mean first fall over all starts
 (a run that stays up counts its length). `--pin-feet` tracks every clip with its stance feet
@@ -32,6 +34,7 @@ from core.skills.evaluate import (
     LOCOMOTION,
     ClipEvaluator,
     random_skills,
+    standing_reference,
     time_up,
     tracking_speed,
 )
@@ -122,6 +125,14 @@ def main() -> None:
              for k in range(runs)])
         print(f"perturbed {clip:18s} falls {perturbed[clip]['falls']}/{runs}, up "
               f"{perturbed[clip]['mean_time_up_s']:.2f} s on average", flush=True)
+    standing_clip = standing_reference(plain.frames)
+    standing = [plain.track(standing_clip, plain.frames, seed=k,
+                            joint_noise=START_NOISE if k else 0.0) for k in range(args.starts)]
+    perturbed_standing = perturbed_summary(
+        [perturbed_eval.track(standing_clip, plain.frames, seed=1000 + k) for k in range(runs)])
+    print(f"{'standing pose held':28s} mean {np.mean([r['mean_error_m'] for r in standing]):.3f} m"
+          f"  falls {sum(r['fell'] for r in standing)}/{len(standing)}, with boxes falls "
+          f"{perturbed_standing['falls']}/{runs}", flush=True)
     loco = [per_clip[n] for n in loco_names]
     result = {
         "mean_error_m": float(np.mean([r["mean_error_m"] for r in per_clip.values()])),
@@ -137,6 +148,10 @@ def main() -> None:
             float(np.mean([t for c in perturbed.values() for t in c["time_up_s"]]))
             if perturbed else None),
         "perturbed": perturbed,
+        "standing": {"mean_error_m": float(np.mean([r["mean_error_m"] for r in standing])),
+                     "falls": int(sum(r["fell"] for r in standing)), "starts": len(standing),
+                     "time_up_s": [time_up(r) for r in standing]},
+        "perturbed_standing": perturbed_standing,
         "random_skills": random_skills(tracker),
         **tracking_speed(tracker, library, rollout(None)),
         "per_clip": per_clip,

@@ -12,7 +12,7 @@ import pytest
 from core.data.library import MotionLibrary
 from core.sim.assist import AssistConfig
 from core.skills.checkpoint import load_tracker
-from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator
+from core.skills.evaluate import EVAL_SECONDS, ClipEvaluator, standing_reference
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +37,20 @@ def test_joint_noise_gives_other_starts_drawn_from_the_seed(evaluator: ClipEvalu
     assert evaluator.run(library, "walk", seed=1, joint_noise=0.01) == noisy[0]
     errors = [plain["mean_error_m"]] + [n["mean_error_m"] for n in noisy]
     assert len(set(np.round(errors, 9))) == 3, errors
+
+
+def test_the_standing_reference_is_the_standing_state_held_still():
+    """`standing_reference`: every frame the standing start's links, at rest."""
+    from core.sim.simulator import SimConfig, link_frames, load_system, standing_state
+
+    q, qd, ref = standing_reference(4)
+    config = SimConfig(solver_iterations=8)
+    pos, rot = link_frames(standing_state(config, load_system(config)))
+    for frame in range(4):
+        np.testing.assert_allclose(ref.links.pos[frame], pos, atol=1e-5)
+        np.testing.assert_allclose(ref.links.rot[frame], rot, atol=1e-5)
+    assert not np.any(qd) and not np.any(ref.links.vel) and not np.any(ref.links.ang)
+    assert np.all(q == q[0])
 
 
 def test_an_unbounded_root_assist_keeps_the_walk_up(library: MotionLibrary, checkpoints: Path):
@@ -161,3 +175,18 @@ def test_slow_starts_start_every_phase_in_the_clip_pose_at_the_asked_speed(
     np.testing.assert_allclose(ramped[1.0][0][2].links.pos, plain.links.pos, atol=1e-5)
     (ramped_rest,) = track_slowed(tracker, {0.0: ramped[0.0]})[0.0]
     assert ramped_rest["first_second_error_m"] < 0.5 * rest["first_second_error_m"]
+
+
+def test_the_instruction_bench_counts_falls_and_times_the_first():
+    """bench.instructions' summary: falls in all, episodes without one, and the first fall's
+    time [s] (an episode without one counts its length)."""
+    from bench.instructions import first_fall_s, summarise
+
+    fell_twice = [{"type": "plan", "frame": 0}, {"type": "fell", "frame": 45},
+                  {"type": "plan", "frame": 45}, {"type": "fell", "frame": 120}]
+    upright = [{"type": "plan", "frame": 0}, {"type": "planning", "frame": 40}]
+    assert first_fall_s(fell_twice, 10.0) == pytest.approx(1.5)
+    assert first_fall_s(upright, 10.0) == 10.0
+    assert summarise([fell_twice, upright], 10.0) == {
+        "episodes": 2, "falls": 2, "episodes_without_fall": 1,
+        "mean_first_fall_s": pytest.approx(5.75)}

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from core.character.mjcf import STANDING_ROOT_HEIGHT
 from core.character.skeleton import SKELETON
 from core.data.library import MotionLibrary
 from core.data.motion import Motion
@@ -90,6 +91,20 @@ def reference(library: MotionLibrary, name: str, frames: int,
     return (q, f32(padded.qd), reference_target(links, q, f32(padded.qd))), min(own, frames)
 
 
+def standing_reference(frames: int) -> tuple[jax.Array, jax.Array, TrackTarget]:
+    """(q, qd, TrackTarget) of `frames` frames that all hold the standing pose (all angles
+    zero, soles on the floor, at rest): what "a person stands still" asks of the tracker at
+    its simplest. No library clip keeps still, and trackers trained on the clips alone fell
+    within 1.5 s of it (docs/tracker.md, session 50)."""
+    q = jnp.zeros((frames, SKELETON.q_size)).at[:, 2].set(STANDING_ROOT_HEIGHT).at[:, 3].set(1.0)
+    motion = Motion("standing", np.asarray(q, np.float64))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    links = LinkState(f32(motion.link_pos), f32(motion.link_rot), f32(motion.link_vel),
+                      f32(motion.link_ang_vel))
+    qd = jnp.zeros((frames, SKELETON.qd_size))
+    return q, qd, reference_target(links, q, qd)
+
+
 class ClipEvaluator:
     """Tracks library clips with one compiled rollout (with or without thrown boxes)."""
 
@@ -112,7 +127,13 @@ class ClipEvaluator:
         cache_key = (id(library), name, transform)
         if cache_key not in self._references:
             self._references[cache_key] = reference(library, name, self.frames, transform)
-        (q, qd, ref), own = self._references[cache_key]
+        return self.track(*self._references[cache_key], seed, joint_noise)
+
+    def track(self, clip: tuple[jax.Array, jax.Array, TrackTarget], own: int, seed: int = 0,
+              joint_noise: float = 0.0) -> dict[str, float]:
+        """`run` on a reference (q, qd, TrackTarget) of `self.frames` frames of which the
+        first `own` are judged (`reference`'s or `standing_reference`'s)."""
+        q, qd, ref = clip
         key = jax.random.PRNGKey(seed)
         noise = jax.random.normal(jax.random.fold_in(key, 1), (q.shape[1] - 7,))
         q0 = q[0].at[7:].add(joint_noise * noise)
