@@ -12,6 +12,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-more-pushes train-locomotion-all-pushed train-locomotion-lower-lr \
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
 	train-locomotion-world-weight8 train-locomotion-averaged govern-locomotion \
+	train-locomotion-standing \
 	arbitrate-locomotion arbitrate-locomotion8 \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
@@ -232,6 +233,20 @@ train-tracker: $(INSTALLED)
 govern-locomotion: $(INSTALLED)
 	$(PY) -m core.skills.governor --reach 0.05 --out checkpoints/locomotion_governed \
 		checkpoints/locomotion_averaged
+
+# locomotion_governed taught to keep still (docs/tracker.md, session 50): 800 iterations of
+# the governed recipe with 40% of the windows from "a person stands still" (24 plans the
+# planner samples from standing, nothing tracked, and the standing pose held for 10 s). About
+# 55 min pinned to one core.
+STANDING_PLANS = runs/standing_plans.npz
+$(STANDING_PLANS): $(INSTALLED)
+	$(PY) -m core.actor.collect_plans --out $@ --episodes 24 --seed 2 \
+		--from-standing "a person stands still" --hold-frames 300
+train-locomotion-standing: $(STANDING_PLANS)
+	$(PY) -m core.skills.train $(GOVERNED_RECIPE) $(WALKS_WEIGHTED) --pos-weight 8 \
+		--iterations 12500 --init-from checkpoints/locomotion_governed \
+		--plans $(STANDING_PLANS) --plan-share 0.4 --run-dir runs/locomotion_standing \
+		--export checkpoints/locomotion_standing
 
 # The look-ahead arbiter over four trained trackers (core/skills/arbiter.py; trains nothing).
 arbitrate-locomotion: $(INSTALLED)

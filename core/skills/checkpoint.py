@@ -30,10 +30,14 @@ from core.skills.train_config import TrainConfig
 # the lowest errors on the walking clips, as few falls under thrown boxes as any
 # (docs/tracker.md, sessions 30-40), and since session 41 with the target governed to within
 # 5 cm of the body (core/skills/governor.py): a third fewer falls under thrown boxes on the
-# walking clips. checkpoints/tracker is the all-clip recipe of `make
+# walking clips; since session 50 continued 800 iterations with windows of the planner's
+# "a person stands still" and the standing pose held (`make train-locomotion-standing`):
+# the governed tracker fell within 1.3 s of keeping still, this one stands (three times the
+# falls under a box thrown every second on the walking clips, docs/tracker.md session 50).
+# checkpoints/tracker is the all-clip recipe of `make
 # train-all-clip-tracker` (session 9); `make train-tracker` (within the 3 h) makes
 # checkpoints/locomotion_3h, its governed copy and locomotion_3h_lowered.
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_governed"
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion_standing"
 CURVE_PNG = Path(__file__).resolve().parents[2] / "docs" / "images" / "tracker_training.png"
 
 
@@ -246,10 +250,13 @@ def _data_line(progress: dict) -> str:
         parts.append("stance feet pinned by core/data/foot_contact.py")
     if train.get("plans"):
         about = progress.get("plans") or {}
+        # Plans sampled from standing (collect_plans --from-standing) had no flags to reach.
+        reached = ("" if "flags_reached" not in about else
+                   f"; that tracker reached {about['flags_reached']} of "
+                   f"{about.get('episodes', '?')} flags")
         parts.append(f"{train['plan_share']:.0%} of the windows from {about.get('plans', '?')} "
-                     f"planner plans in {train['plans']} (made by `{about.get('command', '?')}`;"
-                     f" that tracker reached {about.get('flags_reached', '?')} of "
-                     f"{about.get('episodes', '?')} flags)")
+                     f"planner plans in {train['plans']} (made by `{about.get('command', '?')}`"
+                     f"{reached})")
     if train.get("push_share"):
         every = train.get("push_every", 0)
         where = ("a link drawn as often as the boxes hit it"
