@@ -13,7 +13,7 @@ INSTALLED := $(VENV)/.installed
 	train-locomotion-world-weighted train-locomotion-world-weight4 \
 	train-locomotion-world-weight8 train-locomotion-averaged govern-locomotion \
 	train-locomotion-standing \
-	arbitrate-locomotion arbitrate-locomotion8 \
+	arbitrate-locomotion arbitrate-locomotion8 arbitrate-standing \
 	bench-tracker bench-planner bench-serving browser \
 	clean-venv
 
@@ -263,6 +263,16 @@ arbitrate-locomotion8: $(INSTALLED)
 		checkpoints/locomotion_3h_continued checkpoints/locomotion_averaged \
 		checkpoints/locomotion_world_weight4 checkpoints/locomotion_all_pushed \
 		checkpoints/locomotion_lower_lr
+
+# The same eight after the server's tracker since session 50, which stands still: undisturbed
+# it is locomotion_standing, after a hit the nine are compared (docs/tracker.md, session 50).
+arbitrate-standing: $(INSTALLED)
+	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_standing_arbitrated --horizon 30 \
+		--trigger-error-m 0.03 --after-hit-steps 45 checkpoints/locomotion_standing \
+		checkpoints/locomotion_governed checkpoints/locomotion_3h_lowered \
+		checkpoints/locomotion_world_weight8 checkpoints/locomotion_3h_continued \
+		checkpoints/locomotion_averaged checkpoints/locomotion_world_weight4 \
+		checkpoints/locomotion_all_pushed checkpoints/locomotion_lower_lr
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
