@@ -17,7 +17,7 @@ the plans never share a flag or a sampling key with the benchmark's episodes.
 `--from-standing "a person stands still"` instead samples `--episodes` plans for that
 instruction from the standing pose at the origin, each the first plan a session with that
 instruction would start (nothing is tracked): a tracker trained on the clips alone never met
-a target that keeps still, and the server's fell within 1.5 s of holding the standing pose
+a target that keeps still, and locomotion_governed fell within 1.3 s of holding the standing pose
 (docs/tracker.md, session 50). `--hold-frames N` adds the standing pose itself, held for N
 frames, as one more plan.
 

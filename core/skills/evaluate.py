@@ -95,7 +95,7 @@ def standing_reference(frames: int) -> tuple[jax.Array, jax.Array, TrackTarget]:
     """(q, qd, TrackTarget) of `frames` frames that all hold the standing pose (all angles
     zero, soles on the floor, at rest): what "a person stands still" asks of the tracker at
     its simplest. No library clip keeps still, and trackers trained on the clips alone fell
-    within 1.5 s of it (docs/tracker.md, session 50)."""
+    within 2 s of it (docs/tracker.md, session 50)."""
     q = jnp.zeros((frames, SKELETON.q_size)).at[:, 2].set(STANDING_ROOT_HEIGHT).at[:, 3].set(1.0)
     motion = Motion("standing", np.asarray(q, np.float64))
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
