@@ -256,23 +256,20 @@ arbitrate-locomotion: $(INSTALLED)
 
 # Eight candidates, compared only in the 1.5 s after the box hits the body (docs/tracker.md,
 # session 49).
+ARBITER8_SETTINGS = --horizon 30 --trigger-error-m 0.03 --after-hit-steps 45
+ARBITER8_CANDIDATES = checkpoints/locomotion_governed checkpoints/locomotion_3h_lowered \
+	checkpoints/locomotion_world_weight8 checkpoints/locomotion_3h_continued \
+	checkpoints/locomotion_averaged checkpoints/locomotion_world_weight4 \
+	checkpoints/locomotion_all_pushed checkpoints/locomotion_lower_lr
 arbitrate-locomotion8: $(INSTALLED)
-	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_arbitrated8 --horizon 30 \
-		--trigger-error-m 0.03 --after-hit-steps 45 checkpoints/locomotion_governed \
-		checkpoints/locomotion_3h_lowered checkpoints/locomotion_world_weight8 \
-		checkpoints/locomotion_3h_continued checkpoints/locomotion_averaged \
-		checkpoints/locomotion_world_weight4 checkpoints/locomotion_all_pushed \
-		checkpoints/locomotion_lower_lr
+	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_arbitrated8 $(ARBITER8_SETTINGS) \
+		$(ARBITER8_CANDIDATES)
 
 # The same eight after the server's tracker since session 50, which stands still: undisturbed
 # it is locomotion_standing, after a hit the nine are compared (docs/tracker.md, session 50).
 arbitrate-standing: $(INSTALLED)
-	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_standing_arbitrated --horizon 30 \
-		--trigger-error-m 0.03 --after-hit-steps 45 checkpoints/locomotion_standing \
-		checkpoints/locomotion_governed checkpoints/locomotion_3h_lowered \
-		checkpoints/locomotion_world_weight8 checkpoints/locomotion_3h_continued \
-		checkpoints/locomotion_averaged checkpoints/locomotion_world_weight4 \
-		checkpoints/locomotion_all_pushed checkpoints/locomotion_lower_lr
+	$(PY) -m core.skills.arbiter --out checkpoints/locomotion_standing_arbitrated \
+		$(ARBITER8_SETTINGS) checkpoints/locomotion_standing $(ARBITER8_CANDIDATES)
 
 # The committed recipe: 4,000 plain iterations, then 1,500 with the root trajectory weighted.
 # Four stages (checkpoints/planner/card.md): absolute root positions, root-weighted, then
